@@ -144,6 +144,29 @@ def test_same_seed_same_trials(left_turn_cfg, lt_model):
     np.testing.assert_array_equal(a.positions, b.positions)
 
 
+def test_table_pieces_and_search_workers_change_no_number(left_turn_cfg, lt_model, monkeypatch):
+    from jaxrisk.experiments import loop as loop_module
+
+    keys = trial_keys(7, 0, 5)
+    spec = PlannerSpec("ours", 0.01)
+    pooled = ClosedLoop(left_turn_cfg, lt_model, spec).run(keys)  # one piece of 5 (padded to 8), 2 workers
+    monkeypatch.setattr(loop_module, "TABLE_PIECE", 2)  # pieces of 2, 2, 1, searched in this process
+    local = ClosedLoop(left_turn_cfg, lt_model, spec, search_workers=0).run(keys)
+    for field in ("action", "exec_risk", "nodes_expanded", "pruned_mass", "positions", "outcome"):
+        np.testing.assert_array_equal(getattr(pooled, field), getattr(local, field), err_msg=field)
+    assert np.isfinite(pooled.search_ms[pooled.action >= 0]).all()
+
+
+def test_table_pieces_cover_the_live_rows_once():
+    from jaxrisk.experiments.loop import table_pieces
+
+    live = np.array([0, 3, 4, 9, 10, 11, 20])
+    pieces = table_pieces(live, piece=3)
+    assert [list(rows) for rows, _ in pieces] == [[0, 3, 4], [9, 10, 11], [20]]
+    assert [len(padded) for _, padded in pieces] == [4, 4, 1]
+    assert all((padded[:len(rows)] == rows).all() and (padded[len(rows):] == rows[0]).all() for rows, padded in pieces)
+
+
 def test_plot_trial_writes_png_and_gif(sweep_dir, tmp_path):
     from PIL import Image
 

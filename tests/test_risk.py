@@ -522,22 +522,47 @@ def test_encode_prefix():
     assert int(encode_prefix(jnp.array([1]), 2)) == 1
 
 
-def test_far_agents_are_skipped_only_when_the_bound_holds():
-    from jaxrisk.risk.tables import SKIP_RADIUS, far_from_every_path
+def test_far_branches_are_skipped_only_when_no_draw_can_hit():
+    from jaxrisk.risk.tables import ROUNDING_MARGIN_M, far_from_every_path
 
     ego = jnp.zeros((2, 5, 2))
     chol = jnp.tile(jnp.eye(2) * 0.5, (1, 5, 1, 1))
     valid = jnp.array([True])
     d = 3.0
+    z = jax.random.normal(jax.random.PRNGKey(0), (512, 2))
+    z_max = jnp.max(jnp.linalg.norm(z, axis=-1))[None]
     # Frobenius norm of 0.5 I is 0.5 * sqrt(2); place the mean just beyond / within the bound.
-    edge = d + SKIP_RADIUS * 0.5 * np.sqrt(2.0)
+    edge = d + float(z_max[0]) * 0.5 * np.sqrt(2.0) + ROUNDING_MARGIN_M
     far = jnp.tile(jnp.array([[edge + 0.01, 0.0]]), (1, 5, 1))
     near = jnp.tile(jnp.array([[edge - 0.01, 0.0]]), (1, 5, 1))
-    assert bool(far_from_every_path(ego, far, chol, valid, d**2))
-    assert not bool(far_from_every_path(ego, near, chol, valid, d**2))
-    assert bool(far_from_every_path(ego, near, chol, jnp.array([False]), d**2))  # padding ignored
-    # The bound it relies on: a path at the edge is hit with probability below exp(-R^2/2).
-    z = jax.random.normal(jax.random.PRNGKey(0), (200_000, 2))
-    hits = jnp.any(jnp.linalg.norm(far[0][:, None] + z[None] @ chol[0].transpose(0, 2, 1) - ego[0][:, None], axis=-1)
-                   < d, axis=0)
-    assert int(hits.sum()) <= 200_000 * np.exp(-SKIP_RADIUS**2 / 2) + 3
+    assert bool(far_from_every_path(ego, far, chol, valid, d**2, z_max))
+    assert not bool(far_from_every_path(ego, near, chol, valid, d**2, z_max))
+    assert bool(far_from_every_path(ego, near, chol, jnp.array([False]), d**2, z_max))  # padding ignored
+    assert not bool(far_from_every_path(ego, far.at[0, 2, 0].set(jnp.inf), chol, valid, d**2, z_max))
+    # The bound it relies on: no draw of a skipped path comes within d; the draw that
+    # reaches furthest along the gap comes within it once the path is moved inside the bound.
+    def nearest(mean):
+        x = mean[0][:, None] + z[None] @ chol[0].transpose(0, 2, 1)
+        return float(jnp.min(jnp.linalg.norm(x - ego[0][:, None], axis=-1)))
+    assert nearest(far) >= d
+
+
+@pytest.mark.parametrize("branches", [N_BRANCHES, 8])  # blocks of 1 and of SKIP_BLOCK = 8 branches
+def test_skipping_far_branches_changes_no_number(branches):
+    """Blocks that no draw can bring near the ego are skipped; the tables equal the reference
+    that samples every branch."""
+    ego = ego_sequences(A, H, C_STEPS)
+    pred = random_prediction(11, s=branches)
+    far = np.zeros((N_AGENTS, branches, 1, 2), np.float32)
+    far[0, ::2, :, 1] = 60.0  # agent 0: every other branch far to the side
+    if branches == 8:
+        far[1, :, :, 1] = 60.0  # agent 1: its whole block far
+    pred = pred._replace(mean=pred.mean + far)
+    mask = np.ones(N_AGENTS, bool)
+    draws = agent_branch_draws(jax.random.key(11), N_AGENTS, branches, K_TABLE)
+    table = build(ego, pred, mask, draws)
+    prefix, risk, se, surv = numpy_tables(ego, pred, mask, np.asarray(draws), RADIUS)
+    np.testing.assert_allclose(table.step_risk, risk, atol=FLOAT_TOL)
+    np.testing.assert_allclose(table.prefix_surv_prob, surv, atol=FLOAT_TOL)
+    np.testing.assert_allclose(table.step_risk_se, se, atol=FLOAT_TOL)
+    assert np.max(risk[0]) > 0.05  # the near branches still carry risk

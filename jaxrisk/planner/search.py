@@ -380,15 +380,20 @@ class _RaoStar:
         """Bellman backup over the actions that meet ``bound``."""
         best, best_key = None, None
         for edge in node.edges:
-            if any(c.dead for c in edge.children):
-                continue
-            er = combine_risk(node.risk, edge.missing, sum(p * c.er for p, c in zip(edge.probs, edge.children)))
-            if er > bound:
-                continue
-            q = edge.cost + sum(p * c.value for p, c in zip(edge.probs, edge.children))
-            key = (q, er, edge.index)  # lower cost, then lower risk, then earlier action
-            if best_key is None or key < best_key:
-                best, best_key = edge, key
+            # One pass over the children (this is the search's inner loop); the sums run left
+            # to right from 0, as sum() would.
+            weighted = value = 0.0
+            for p, c in zip(edge.probs, edge.children):
+                if c.dead:
+                    break
+                weighted += p * c.er
+                value += p * c.value
+            else:
+                er = combine_risk(node.risk, edge.missing, weighted)
+                if er <= bound:
+                    key = (edge.cost + value, er, edge.index)  # lower cost, then lower risk, then earlier action
+                    if best_key is None or key < best_key:
+                        best, best_key = edge, key
         if best is None:
             node.dead, node.value, node.er, node.best = True, math.inf, 1.0, None
         else:

@@ -47,6 +47,7 @@ Invalid inputs (flagged per agent in ``bad_input``, never silent):
 """
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -118,27 +119,30 @@ def _branch_window_hits(ego_paths, mean, chol, z, safety_sq, num_actions, horizo
     )
 
 
-SKIP_RADIUS = 6.0
-"""An agent is skipped when every branch mean stays this many standard deviations beyond the
-safety distance from every ego path: its near-collision probability is then below
-exp(-SKIP_RADIUS**2 / 2) = 1.5e-8 (see ``far_from_every_path``) and is reported as 0."""
+SKIP_BLOCK = 8
+"""Branches per skip test: the tables loop over blocks of this many branches of one agent and
+skip a block that no draw can bring near the ego (``far_from_every_path``)."""
+
+ROUNDING_MARGIN_M = 1e-3
+"""Slack (m) on the skip test for float32 rounding of the distances it bounds (about 1e-5 m at
+the few hundred metres of a scenario)."""
 
 
-def far_from_every_path(ego_paths, mean, chol, valid, safety_sq):
-    """True when no sample of any valid branch can come near the ego except with probability
-    below exp(-SKIP_RADIUS**2 / 2).
+def far_from_every_path(ego_paths, mean, chol, valid, safety_sq, z_max):
+    """True when no draw of any valid branch comes within the safety distance of any ego path.
 
-    ego_paths (P, T, 2), mean (S, T, 2), chol (S, T, 2, 2), valid (S,). With x_t = m_t + L_t z,
-    |x_t - e_t| < d needs |L_t z| > |m_t - e_t| - d, so |z| > r_t = (|m_t - e_t| - d) / ||L_t||_F
-    (the Frobenius norm bounds the largest singular value). With one z for the whole path, the
-    probability of any near collision is at most P(|z| > min_t r_t) = exp(-min_t r_t^2 / 2) for a
-    2-D standard normal z. Unlike the paper's code, which returned zero whenever the mean
-    distance exceeded d, this bound holds however wide the tube is.
+    ego_paths (P, T, 2), mean (S, T, 2), chol (S, T, 2, 2), valid (S,), z_max (S,) the largest
+    |z| among each branch's draws. With x_t = m_t + L_t z, |x_t - e_t| >= |m_t - e_t| - ||L_t||_F |z|
+    (the Frobenius norm bounds the largest singular value), so when |m_t - e_t| - d exceeds
+    ||L_t||_F z_max at every step no draw can hit: the skip is exact for the given draws and
+    changes no number of the tables. Unlike the paper's code, which returned zero whenever the
+    mean distance exceeded d, this holds however wide the tube is. Non-finite inputs are never
+    far (the full computation flags them).
     """
     gap = jnp.linalg.norm(mean[None] - ego_paths[:, None], axis=-1) - jnp.sqrt(safety_sq)  # (P, S, T)
-    sigma = jnp.sqrt(jnp.sum(chol**2, axis=(-2, -1)))  # (S, T)
-    radius = jnp.where(jnp.isfinite(gap), gap / jnp.maximum(sigma, 1e-12), -jnp.inf)
-    return jnp.all(jnp.where(valid[None, :, None], radius >= SKIP_RADIUS, True))
+    reach = jnp.sqrt(jnp.sum(chol**2, axis=(-2, -1))) * z_max[:, None] + ROUNDING_MARGIN_M  # (S, T)
+    far = jnp.isfinite(gap) & jnp.isfinite(reach) & (gap >= reach)
+    return jnp.all(jnp.where(valid[None, :, None], far, True))
 
 
 def _first_hit_stats(hits, num_actions):
@@ -202,6 +206,7 @@ def risk_tables(
       num_maneuvers: M (static); steps_per_decision: c (static); horizon: H (static).
     """
     num_actions = _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, steps_per_decision, horizon)
+    n, s = pred.prob.shape
     periods = horizon * steps_per_decision
     num_samples = draws.shape[2]
     codes_total = num_maneuvers**horizon
@@ -216,19 +221,24 @@ def risk_tables(
         horizon=horizon,
         steps_per_decision=steps_per_decision,
     )
-    per_agent = jax.vmap(window, in_axes=(None, 0, 0, 0, None))
+    per_block = jax.vmap(window, in_axes=(None, 0, 0, 0, None))
     valid = pred.valid & agent_mask[:, None]
+    z_max = jnp.max(jnp.linalg.norm(draws, axis=-1), axis=-1)  # (n, S)
 
-    def agent_hits(a):
-        m, l, z, ok = a
-        compute = lambda: per_agent(ego_paths, m, l, z, safety_sq)
+    def block_hits(a):
+        m, l, z, ok, zm = a
+        compute = lambda: per_block(ego_paths, m, l, z, safety_sq)
         none = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(compute))
-        return jax.lax.cond(far_from_every_path(ego_paths, m, l, ok, safety_sq), none, compute)
+        return jax.lax.cond(far_from_every_path(ego_paths, m, l, ok, safety_sq, zm), none, compute)
 
-    # lax.map over agents (a loop, not a vmap): the loop boundary materialises each depth's hits,
-    # which otherwise XLA fuses into every consumer and recomputes once per deeper depth; and the
-    # cond inside it really skips the sampling of an agent far from every ego path.
-    hits = jax.lax.map(agent_hits, (mean, chol, draws, valid))
+    # lax.map over blocks of branches (a loop, not a vmap): the loop boundary materialises each
+    # depth's hits, which otherwise XLA fuses into every consumer and recomputes once per deeper
+    # depth; and the cond inside it really skips the sampling of a block that cannot come near
+    # (padding and pruned branches included).
+    block = math.gcd(s, SKIP_BLOCK)
+    blocks = lambda x: x.reshape((n * s // block, block) + x.shape[2:])
+    hits = jax.lax.map(block_hits, jax.tree.map(blocks, (mean, chol, draws, valid, z_max)))
+    hits = tuple(x.reshape((n, s) + x.shape[2:]) for x in hits)
     alpha, beta = _first_hit_stats(hits, num_actions)  # (n, S, P, H)
 
     active = pred.valid & agent_mask[:, None]
