@@ -1,7 +1,9 @@
 """Closed-loop throughput: N left-turn trials of planner 'ours' (Delta = 0.001), in chunks.
 
 Compilation is excluded: one chunk of the same size runs first as a warm-up. Reports wall
-time, the time spent in the host-side search, and in the batched JAX calls.
+time, the host-side search time summed over the search worker processes, and the time the
+host waited for the batched JAX calls (search and risk tables overlap, see
+``jaxrisk.experiments.loop.TABLE_PIECE``, so the parts do not add up to the wall time).
     python benchmarks/sweep.py [--trials 1000] [--chunk 250] [--json PATH]
 """
 
@@ -44,9 +46,9 @@ def main():
     outcomes = np.concatenate(outcomes)
     out = {"trials": args.trials, "chunk": args.chunk, "wall_s": wall, "planner_s": planner, "jax_s": jax_s,
            "compile_and_warmup_s": compile_s, "success_rate": float((outcomes == 0).mean()), "machine": machine()}
-    print(f"{args.trials} closed-loop trials of 'ours' ({cfg.name}) in {wall:.1f} s: search {planner:.1f} s, "
-          f"batched JAX {jax_s:.1f} s, other host work {wall - planner - jax_s:.1f} s "
-          f"(warm-up incl. compilation {compile_s:.1f} s); success {100 * out['success_rate']:.1f} %")
+    print(f"{args.trials} closed-loop trials of 'ours' ({cfg.name}) in {wall:.1f} s (warm-up incl. compilation "
+          f"{compile_s:.1f} s); success {100 * out['success_rate']:.1f} %. Search {planner:.1f} s summed over the "
+          f"worker processes, host waiting for the batched JAX calls {jax_s:.1f} s (the two overlap)")
     print(f"machine: {out['machine']}")
     write_json(args.json, out)
 
