@@ -11,6 +11,7 @@ never forked. A worker exits when its stdin closes (at the parent's exit, or ``c
 from __future__ import annotations
 
 import atexit
+import os
 import pickle
 import queue
 import struct
@@ -46,9 +47,11 @@ class WorkerPool:
             raise ValueError(f"a worker pool needs at least one process, got {size}")
         self._idle = queue.SimpleQueue()
         self._procs = []
+        # The workers see the caller's import path, so that an uninstalled checkout works too.
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
         for _ in range(size):
             proc = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE)
+                                    stdout=subprocess.PIPE, env=env)
             self._procs.append(proc)
             self._idle.put(proc)
         # One thread per process does its blocking pipe I/O (which releases the GIL).
