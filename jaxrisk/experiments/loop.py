@@ -1,9 +1,10 @@
 """The online planning loop (paper Alg. 2), batched across trials in lock-step.
 
 At each control period, for all B trials at once: one jitted call filters and predicts every
-agent from its observation window, one jitted call rolls out the ego's action sequences and
-builds the risk tables, the host-side planner (RAO* or the exact solver) runs once per live
-trial, and one jitted call steps the world. Finished trials (goal, near collision, time
+agent from its observation window, jitted calls roll out the ego's action sequences and
+build the risk tables of the live trials (in pieces, ``TABLE_PIECE``), the host-side planner
+(RAO* or the exact solver) runs once per live trial in worker processes as soon as its piece
+is built, and one jitted call steps the world. Finished trials (goal, near collision, time
 limit) are frozen by the world and cost neither risk-table nor planner time.
 
 Planners (names of the paper's Table 1):
@@ -52,8 +53,8 @@ OUTCOMES = ("success", "near_collision", "timeout")
 TABLE_PIECE = 32
 """Live trials per risk-table call. XLA runs each call on one core and the search is host-side
 Python, so the work of a step is spread over the cores: worker threads build the tables of later
-pieces while worker processes search the pieces already built (a lane-change sweep runs about
-2.5x faster on a 2-core CPU). A piece is padded to a power of two, so a sweep compiles at most
+pieces while worker processes search the pieces already built (on a 2-core CPU the lane-change
+Table 1 went from 970 s to 464 s). A piece is padded to a power of two, so a sweep compiles at most
 log2(TABLE_PIECE) + 1 table shapes. The numbers do not depend on the split (tested)."""
 TABLE_WORKERS = 2
 SEARCH_WORKERS = 2
