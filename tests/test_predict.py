@@ -236,36 +236,6 @@ def test_cruise_frame_removes_speed_and_prediction_adds_it_back():
     np.testing.assert_allclose(np.asarray(pred.mean[0]), expect, atol=1e-3)
 
 
-def test_cruise_frame_predicts_a_braking_agent_at_an_unseen_speed_exactly():
-    """Demonstrations that cruise at different speeds and slow down alike (2 m/s^2 from 2 s to
-    3.5 s, then 3 m/s slower) give one deviation profile d(t); an agent at a speed none of them
-    had, observed just after its braking, is recognised at its clock and predicted exactly:
-    x_now + v0 t dt + d(i + t) - d(i) (hand-solved: 3 m/s below v0 from here on). A prediction
-    at the window's mean speed would be about a metre off."""
-    dt, n, t = 0.2, 6, 40
-    clock = np.arange(t) * dt
-    braking = np.clip(clock - 2.0, 0.0, 1.5)
-    dev = -0.5 * 2.0 * braking**2 - 3.0 * np.maximum(clock - 3.5, 0.0)
-    pos = np.stack([np.stack([v * clock + dev, np.zeros(t)], -1) for v in np.linspace(8.0, 11.0, n)])
-    lib = tubes.build_library(pos.astype(np.float32), np.full(n, t), np.zeros(n, int), ["slow"], dt,
-                              cov_floor=0.01, cruise_axis=(1.0, 0.0))
-    w = 10  # long enough for the end of the braking to pin the clock
-    model = flt.make_intent_model(lib, w, ["slow"])
-    v0, i, h = 14.0, 20, 6
-    truth = np.stack([v0 * clock + dev + 5.0, np.full(t, -1.0)], -1).astype(np.float32)
-    window = truth[i - w + 1: i + 1]
-    log_post = flt.filter_step(model, None, window).log_post
-    assert abs(int(jnp.argmax(log_post[0])) - i) <= 1
-    pred = predict(model, log_post, window, horizon=h, eps=1e-4, max_branches=4)
-    weight = np.asarray(pred.prob) / float(np.sum(pred.prob))
-    mean = np.einsum("s,sha->ha", weight, np.asarray(pred.mean))
-    future = truth[i + 1: i + 1 + h]
-    np.testing.assert_allclose(mean, future, atol=0.1)
-    mean_speed = (window[-1, 0] - window[0, 0]) / ((w - 1) * dt)
-    naive = window[-1, 0] + mean_speed * dt * np.arange(1, h + 1)
-    assert np.abs(naive - future[:, 0]).max() > 1.0
-
-
 def test_cruise_axis_round_trips_through_the_file(tmp_path):
     pos = np.stack([np.stack([v * np.arange(12) * 0.2, np.zeros(12)], -1) for v in (8.0, 9.0, 10.0)])
     lib = tubes.build_library(pos.astype(np.float32), np.full(3, 12), np.zeros(3, int), ["keep_lane"], 0.2,

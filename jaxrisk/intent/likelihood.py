@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .tubes import START_FRAME, TubeLibrary
+from .tubes import TubeLibrary
 
 SHORT_RULES = ("extrapolate", "exclude", "clamp")
 COV_SOURCES = ("displacement", "marginal")
@@ -127,14 +127,6 @@ def aligned_gaussians(lib: TubeLibrary, window: int, short_rule: str,
             back_cov = (lib.disp_cov[:, np.zeros_like(k), mirror]
                         + lib.disp_cov[:, np.zeros_like(k), np.broadcast_to(clock, k.shape)])
         cov = jnp.where(before[None, :, :, None, None], back_cov, cov)
-    if tuple(lib.cruise_axis) != START_FRAME:
-        # The observed window is taken into the cruise frame with its own mean speed
-        # (tubes.cruise_frame), which removes its mean velocity along u over the window; remove
-        # the same from the tube's window segment, so that a window cut from the tube mean of an
-        # agent at any cruising speed matches it exactly at its own clock.
-        u = jnp.asarray(lib.cruise_axis, mean.dtype)
-        seg = (mean[:, :, -1] - mean[:, :, 0]) @ u / (window - 1)          # (M, L) per point
-        mean = mean - (seg[:, :, None] * (np.arange(window) - (window - 1)))[..., None] * u
     usable = lib.mask
     if short_rule == "exclude":
         usable = usable & ~jnp.asarray(before.any(axis=1))[None, :]

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
 from .filter import IntentModel, filter_step
-from .tubes import START_FRAME, TubeLibrary
+from .tubes import TubeLibrary, cruise_frame
 
 
 class Prediction(NamedTuple):
@@ -87,8 +87,7 @@ class FutureTables(NamedTuple):
     Fields:
       maneuver: (M, L, h) int32, maneuver at future step t = 1..h.
       disp:     (M, L, h, 2) float32, mean displacement from the current position (m), in
-                the library's frame (cruise frame: less the state's deviation speed along the
-                axis times t dt, see :func:`cruise_motion`).
+                the library's frame.
       chol:     (M, L, h, 2, 2) float32, lower Cholesky factor of its covariance.
     """
 
@@ -97,38 +96,13 @@ class FutureTables(NamedTuple):
     chol: jax.Array
 
 
-def _slope_weights(window: int, dt: float) -> jax.Array:
-    """(w,) weights whose dot product with a window's displacements from its newest point is
-    the least-squares speed of a line through the newest point (t_j = (j - w + 1) dt)."""
-    t = (jnp.arange(window, dtype=jnp.float32) - (window - 1)) * dt
-    return t / jnp.sum(t * t)
-
-
 def cruise_motion(lib: TubeLibrary, window, horizon: int) -> jax.Array:
-    """(h, 2) what the cruise frame takes out of a prediction: u v t dt at t = 1..h (zeros in
-    the start frame), with v the agent's speed along the cruise axis u, the least-squares slope
-    of its whole window through the newest point. Add it to every branch's displacement:
-    :func:`future_tables` takes out the same slope of the branch's own tube segment, so each
-    branch extrapolates at the cruising speed v0 that, with its tube's deviation, explains
-    the window (a braking agent is not extrapolated at its mean speed over the window)."""
-    if tuple(lib.cruise_axis) == START_FRAME:
-        return jnp.zeros((horizon, 2), window.dtype)
-    u = jnp.asarray(lib.cruise_axis, window.dtype)
-    slope = _slope_weights(window.shape[0], lib.control_period).astype(window.dtype)
-    speed = jnp.dot(slope, (window - window[-1]) @ u)
+    """(h, 2) what the cruise frame takes out of a prediction: u v t dt at t = 1..h, with v the
+    window's mean speed along the cruise axis u (zeros in the start frame;
+    :func:`jaxrisk.intent.tubes.cruise_frame`). Add it to every branch's displacement."""
+    speed = cruise_frame(lib, window)[1]
     steps = jnp.arange(1, horizon + 1, dtype=window.dtype) * lib.control_period
-    return speed * steps[:, None] * u
-
-
-def _deviation_velocity(lib: TubeLibrary, window: int) -> jax.Array:
-    """(M, L) the least-squares slope along the cruise axis of each state's window segment of
-    the tube mean (as :func:`cruise_motion` takes it of an observed window; before clock 0 the
-    agent cruised, so its deviation stayed at mu[0])."""
-    u = jnp.asarray(lib.cruise_axis, lib.mean.dtype)
-    clock = jnp.arange(lib.max_length)
-    k = jnp.maximum(clock[:, None] - (window - 1) + jnp.arange(window)[None, :], 0)  # (L, w)
-    seg = (lib.mean[:, k] - lib.mean[:, clock][:, :, None]) @ u                         # (M, L, w)
-    return seg @ _slope_weights(window, lib.control_period).astype(seg.dtype)
+    return speed * steps[:, None] * jnp.asarray(lib.cruise_axis, window.dtype)
 
 
 def future_tables(model: IntentModel, horizon: int, cov_mode: str = "displacement"
@@ -142,13 +116,6 @@ def future_tables(model: IntentModel, horizon: int, cov_mode: str = "displacemen
                         indexing="ij")
     roll = lambda m, i: _rollout(lib, model.trans.successor, m, i, horizon, cov_mode)
     maneuver, disp, cov = jax.vmap(jax.vmap(roll))(m, i)
-    if tuple(lib.cruise_axis) != START_FRAME:
-        # The tube's deviations are from cruising at the demonstration's initial speed v0, and
-        # cruise_motion adds the window's speed v = v0 + (the deviation's speed over the same
-        # window): take that deviation speed out again, per state.
-        steps = jnp.arange(1, horizon + 1, dtype=disp.dtype) * lib.control_period
-        dv = _deviation_velocity(lib, model.window.window)[:, :, None, None] * steps[:, None]  # (M, L, h, 1)
-        disp = disp - dv * jnp.asarray(lib.cruise_axis, disp.dtype)
     return FutureTables(maneuver=maneuver.astype(jnp.int32), disp=disp, chol=_chol_2x2(cov))
 
 

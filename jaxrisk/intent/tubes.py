@@ -30,10 +30,8 @@ different speeds, so in the start frame the longitudinal spread of a tube grows 
 cruise axis u (unit vector; the road direction), every demonstration is expressed as its
 deviation from cruising at its initial speed v0 = u . (x_1 - x_0) / dt:
 x'_t = x_t - x_0 - u v0 t dt. Observation windows get the same treatment with the window's
-own mean speed (:func:`cruise_frame`). Predictions add the cruising back per branch: u v0 t dt
-with v0 the window's least-squares speed less the same speed of the branch's own tube segment
-(:func:`jaxrisk.intent.predict.cruise_motion`), so that an agent braking mid-maneuver is not
-extrapolated at its mean speed over the window. This assumes agents cruise at a roughly constant speed
+own mean speed (:func:`cruise_frame`), and predictions add u v t dt back
+(:mod:`jaxrisk.intent.predict`). This assumes agents cruise at a roughly constant speed
 along u, which holds on a straight road; the left turn keeps the start frame (its agents
 brake to a stop, so their speed is the very thing the tubes must model).
 
