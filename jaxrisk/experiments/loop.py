@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import functools
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -41,7 +41,7 @@ from ..intent.filter import IntentModel, filter_step, maneuver_probabilities, un
 from ..intent.from_config import horizon_steps
 from ..intent.predict import predict
 from ..planner.search import solve
-from ..planner.vehicle import PlanningTables, VehicleProblem, make_planning_tables
+from ..planner.vehicle import PlanningTables, VehicleProblem, make_planning_tables, problem_args
 from ..planner.workers import worker_pool
 from ..risk.montecarlo import agent_branch_draws
 from ..world.scenario import Scenario
@@ -82,6 +82,13 @@ def solve_piece(tables: PlanningTables, count: int, job: SearchJob) -> list[tupl
         out.append((res.feasible and res.action is not None, res.action, res.exec_risk,
                     res.wall_time_s * 1e3, res.nodes_expanded, problem.pruned_mass))
     return out
+
+
+def _run_now(fn, *args) -> Future:
+    """``fn(*args)`` in this process, as an already finished future (``search_workers=0``)."""
+    done = Future()
+    done.set_result(fn(*args))
+    return done
 
 
 def table_pieces(live_rows: np.ndarray, piece: int | None = None):
@@ -235,12 +242,9 @@ class ClosedLoop:
 
     # ---------------------------------------------------------------- run
     def search_job(self) -> SearchJob:
-        cfg = self.cfg
-        args = dict(action_costs=cfg.ego.action_costs, decision_s=self.c * self.sc.dt, goal_s=self.sc.goal_s,
-                    max_speed=cfg.world.max_speed_mps, num_maneuvers=self.M, epsilon=cfg.intent.epsilon)
         solver = "exact" if self.spec.name == "ours_exact" else "rao_star"
-        opts = {"max_expansions": cfg.planner.max_expansions} if solver == "rao_star" else {}
-        return SearchJob(args, self.spec.risk_bound, solver, opts)
+        opts = {"max_expansions": self.cfg.planner.max_expansions} if solver == "rao_star" else {}
+        return SearchJob(problem_args(self.cfg, self.sc), self.spec.risk_bound, solver, opts)
 
     def run(self, keys, progress=None) -> TrialLog:
         """Run B trials (keys (B,) PRNG keys) to completion; ``progress(steps_done)`` per step."""
@@ -254,7 +258,7 @@ class ClosedLoop:
         committed = jnp.zeros((b,), bool)
         planner = self.spec.name != "acceleration_based"
         job = self.search_job() if planner else None
-        processes = worker_pool(self.search_workers) if planner and self.search_workers > 0 else None
+        search = worker_pool(self.search_workers).submit if planner and self.search_workers > 0 else _run_now
         k = 0
         fetch = lambda st, pr, rows: jax.device_get(self._tables(st, pr, jnp.asarray(rows), self.draws))
         with ThreadPoolExecutor(max_workers=TABLE_WORKERS) as threads:
@@ -262,13 +266,14 @@ class ClosedLoop:
                 live = ~np.asarray(states.done)
                 if not live.any():
                     break
+                live_idx = np.flatnonzero(live)
                 t0 = time.perf_counter()
                 log_prior, preds, probs, _ = self._perceive(self.model, states, log_prior, self.fixed, self.target)
                 actions = np.array(self._fallback(states), np.int32)
                 pieces = []
                 if planner:
                     pieces = [(rows, threads.submit(fetch, states, preds, padded))
-                              for rows, padded in table_pieces(np.flatnonzero(live))]
+                              for rows, padded in table_pieces(live_idx)]
                 else:
                     acc_actions, committed = self._accel_rule(states, committed)
                     actions = np.asarray(acc_actions, np.int32)
@@ -279,14 +284,12 @@ class ClosedLoop:
                     t0 = time.perf_counter()
                     tables = built.result()
                     log.jax_ms[k] += (time.perf_counter() - t0) * 1e3
-                    work = (tables, len(rows), job)
-                    searches.append((rows, processes.submit(solve_piece, *work) if processes else solve_piece(*work)))
+                    searches.append((rows, search(solve_piece, tables, len(rows), job)))
                 for rows, found in searches:
-                    for i, (ok, action, er, ms, nodes, pruned) in zip(rows, found.result() if processes else found):
+                    for i, (ok, action, er, ms, nodes, pruned) in zip(rows, found.result()):
                         log.search_ms[i, k], log.nodes_expanded[i, k], log.pruned_mass[i, k] = ms, nodes, pruned
                         if ok:
                             actions[i], log.feasible[i, k], log.exec_risk[i, k] = action, True, er
-                live_idx = np.flatnonzero(live)
                 if not planner:
                     log.feasible[live_idx, k] = True
                 log.action[live_idx, k] = actions[live_idx]

@@ -222,14 +222,19 @@ class VehicleProblem:
         return node[0] >= self.H
 
 
+def problem_args(cfg, scenario: Scenario, *, epsilon: float | None = None) -> dict:
+    """``VehicleProblem`` keyword arguments (costs, decision step, goal, speed limit, maneuvers,
+    epsilon) of ``cfg`` (a ``ScenarioConfig``); ``epsilon`` defaults to ``cfg.intent.epsilon``."""
+    return dict(action_costs=cfg.ego.action_costs,
+                decision_s=cfg.planner.decision_clocks * cfg.world.control_period_s, goal_s=scenario.goal_s,
+                max_speed=cfg.world.max_speed_mps, num_maneuvers=len(scenario.maneuvers),
+                epsilon=cfg.intent.epsilon if epsilon is None else epsilon)
+
+
 def vehicle_problem(cfg, scenario: Scenario, tables: PlanningTables, *, epsilon: float | None = None,
                     cls=VehicleProblem) -> VehicleProblem:
-    """``cls(tables, ...)`` with the costs, decision step, goal and speed limit of ``cfg``
-    (a ``ScenarioConfig``); ``epsilon`` defaults to ``cfg.intent.epsilon``."""
-    return cls(tables, action_costs=cfg.ego.action_costs,
-               decision_s=cfg.planner.decision_clocks * cfg.world.control_period_s, goal_s=scenario.goal_s,
-               max_speed=cfg.world.max_speed_mps, num_maneuvers=len(scenario.maneuvers),
-               epsilon=cfg.intent.epsilon if epsilon is None else epsilon)
+    """``cls(tables, **problem_args(cfg, scenario, epsilon=epsilon))``."""
+    return cls(tables, **problem_args(cfg, scenario, epsilon=epsilon))
 
 
 @contextlib.contextmanager

@@ -241,10 +241,9 @@ def risk_tables(
     hits = tuple(x.reshape((n, s) + x.shape[2:]) for x in hits)
     alpha, beta = _first_hit_stats(hits, num_actions)  # (n, S, P, H)
 
-    active = pred.valid & agent_mask[:, None]
     labels_ok = jnp.all((labels >= 0) & (labels < num_maneuvers), axis=-1)
     prob_ok = jnp.isfinite(pred.prob)
-    weights = jnp.where(active & labels_ok & prob_ok, pred.prob, 0.0).astype(jnp.float32)  # (n, S)
+    weights = jnp.where(valid & labels_ok & prob_ok, pred.prob, 0.0).astype(jnp.float32)  # (n, S)
     onehot = jax.nn.one_hot(_prefix_codes(labels, num_maneuvers), codes_total, dtype=jnp.float32)  # (n,S,H,C)
     group_w = weights[:, :, None, None] * onehot
     group_w2 = weights[:, :, None, None] ** 2 * onehot
@@ -270,7 +269,7 @@ def risk_tables(
     surv = jnp.where(masked[:, None, None, None], code_zero, den)
 
     positions_finite = jnp.all(jnp.isfinite(mean), axis=(-2, -1)) & jnp.all(jnp.isfinite(chol), axis=(-3, -2, -1))
-    branch_bad = active & ~(positions_finite & labels_ok & prob_ok)
+    branch_bad = valid & ~(positions_finite & labels_ok & prob_ok)
     ego_bad = ~jnp.all(jnp.isfinite(ego_paths))
     bad_input = agent_mask & (jnp.any(branch_bad, axis=-1) | ego_bad)
     return RiskTable(
