@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from . import argtypes
 from .config import ConfigError, load_config
 
 
@@ -44,15 +45,14 @@ def _cmd_plot_scenario(args) -> int:
     return 0
 
 
-def _floats(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+def _planner_names(text: str) -> list[str]:
+    from .experiments.loop import PLANNERS
 
-
-def _names(text: str) -> list[str]:
-    return [x.strip() for x in text.split(",") if x.strip()]
+    names = argtypes.names(text)
+    unknown = [n for n in names if n not in PLANNERS]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown planner(s) {unknown or text!r}; expected some of {', '.join(PLANNERS)}")
+    return names
 
 
 def _model(args, cfg):
@@ -77,7 +77,7 @@ def _cmd_sweep(args) -> int:
     from .experiments.sweep import run_sweep, spec_list
 
     cfg = load_config(args.config)
-    specs = spec_list(_names(args.planners), args.risk_bounds or [cfg.planner.risk_bound])
+    specs = spec_list(args.planners, args.risk_bounds or [cfg.planner.risk_bound])
     res = run_sweep(cfg, _model(args, cfg), specs, trials=args.trials or cfg.experiment.trials,
                     seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
                     chunk=args.chunk, resume=args.resume)
@@ -162,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demos", help="roll out the driver models into demonstrations (.npz)")
     s.add_argument("--config", required=True)
     s.add_argument("--out", required=True)
-    s.add_argument("--per-maneuver", type=int, default=None, help="default: experiment.demos_per_maneuver")
+    s.add_argument("--per-maneuver", type=argtypes.positive_int, default=None, help="default: experiment.demos_per_maneuver")
     s.add_argument("--seed", type=int, default=None, help="default: experiment.demo_seed")
     s.set_defaults(func=_cmd_demos)
 
@@ -185,15 +185,15 @@ def build_parser() -> argparse.ArgumentParser:
         s = sub.add_parser(name, help=helptext)
         s.add_argument("--config", required=True)
         if name == "sweep":
-            s.add_argument("--planners", default="ours", help="comma-separated: ours,ours_exact,conservative,"
+            s.add_argument("--planners", type=_planner_names, default=["ours"], help="comma-separated: ours,ours_exact,conservative,"
                                                               "risky,acceleration_based")
-            s.add_argument("--risk-bounds", type=_floats, default=None, help="default: planner.risk_bound")
+            s.add_argument("--risk-bounds", type=argtypes.probabilities, default=None, help="default: planner.risk_bound")
         else:
-            s.add_argument("--bounds", type=_floats, default=[0.0001, 0.001, 0.01, 0.1, 0.5, 0.99])
-        s.add_argument("--trials", type=int, default=None, help="default: experiment.trials")
+            s.add_argument("--bounds", type=argtypes.probabilities, default=[0.0001, 0.001, 0.01, 0.1, 0.5, 0.99])
+        s.add_argument("--trials", type=argtypes.positive_int, default=None, help="default: experiment.trials")
         s.add_argument("--seed", type=int, default=None, help="default: experiment.seed")
         s.add_argument("--pfts", default=None, help="tube library .npz (default: fit on generated demos)")
-        s.add_argument("--chunk", type=int, default=250, help="trials per chunk written to disk")
+        s.add_argument("--chunk", type=argtypes.positive_int, default=250, help="trials per chunk written to disk")
         s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
         s.add_argument("--out", required=True)
         s.set_defaults(func=func)
@@ -225,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("reproduce", help="regenerate every result and figure on the default configs")
     s.add_argument("--out", default="results", help="directory for result files (default: results/)")
-    s.add_argument("--trials", type=int, default=None, help="closed-loop trials per row (default: the configs')")
+    s.add_argument("--trials", type=argtypes.positive_int, default=None, help="closed-loop trials per row (default: the configs')")
     s.add_argument("--quick", action="store_true", help="small profile grid and refinement (a smoke run)")
     s.set_defaults(func=_cmd_reproduce)
     return p

@@ -57,3 +57,36 @@ def test_validate_config_cli(tmp_path, capsys):
     bad = _write(tmp_path, (CONFIGS / "left_turn.toml").read_text(), "control_period_s = 0.2", "control_period_s = -1")
     assert main(["validate-config", str(bad)]) == 2
     assert "world.control_period_s" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["sweep", "--planners", "ours,fast"], "fast"),
+    (["sweep", "--risk-bounds", "0.01,-1"], "--risk-bounds"),
+    (["risk-sweep", "--bounds", "nan"], "--bounds"),
+    (["sweep", "--trials", "0"], "--trials"),
+    (["risk-sweep", "--chunk", "-5"], "--chunk"),
+    (["reproduce", "--trials", "two"], "--trials"),
+])
+def test_cli_rejects_bad_arguments_before_running(argv, named, capsys):
+    # Rejected by argparse (exit 2, the offending option named) before any config is read or
+    # trial run: "--trials 0" used to run the config's 1000 trials.
+    extra = [] if argv[0] == "reproduce" else ["--config", str(CONFIGS / "left_turn.toml"), "--out", "unused"]
+    with pytest.raises(SystemExit) as exc:
+        main(argv + extra)
+    assert exc.value.code == 2
+    assert named in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["profile", "--repeats", "0"], "--repeats"),
+    (["profile", "--agents", "1,0"], "--agents"),
+    (["profile", "--budget-s", "inf"], "--budget-s"),
+    (["refine", "--config", "x.toml", "--val-fraction", "2"], "--val-fraction"),
+    (["refine", "--config", "x.toml", "--lr", "-0.1"], "--lr"),
+    (["refine", "--config", "x.toml", "--steps", "0"], "--steps"),
+])
+def test_cli_rejects_bad_numbers_of_profile_and_refine(argv, named, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv + ["--out", "unused"])
+    assert exc.value.code == 2
+    assert named in capsys.readouterr().err

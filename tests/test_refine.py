@@ -106,6 +106,9 @@ def test_split_groups_keeps_groups_whole():
     assert set(groups[train]).isdisjoint(groups[val])
     assert len(set(groups[val])) == 3 and len(train) + len(val) == len(groups)
     np.testing.assert_array_equal(val, rf.split_groups(groups, 0.3, seed=1)[1])
+    for bad in (0.0, 1.0, 2.0, float("nan")):  # used to be clipped silently to 1 or N - 1 groups
+        with pytest.raises(ValueError, match="val_fraction"):
+            rf.split_groups(groups, bad, seed=1)
 
 
 # --- parametrisation -----------------------------------------------------------------------------

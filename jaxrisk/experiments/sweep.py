@@ -41,13 +41,14 @@ PER_STEP_KEYS = ("action", "exec_risk", "feasible", "search_ms", "nodes_expanded
 
 
 def versions() -> dict:
-    import brax
-    import optax
+    # Read from the installed metadata: importing brax only for its version costs a second and
+    # prints mujoco's optional-import warnings.
+    from importlib.metadata import version
 
     from .. import __version__
 
-    return {"jaxrisk": __version__, "jax": jax.__version__, "numpy": np.__version__, "optax": optax.__version__,
-            "brax": brax.__version__, "python": platform.python_version(), "machine": platform.machine(),
+    return {"jaxrisk": __version__, "jax": jax.__version__, "numpy": np.__version__, "optax": version("optax"),
+            "brax": version("brax"), "python": platform.python_version(), "machine": platform.machine(),
             "cpu_count": __import__("os").cpu_count()}
 
 

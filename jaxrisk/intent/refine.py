@@ -67,6 +67,7 @@ import numpy as np
 import optax
 from jax.scipy.special import logsumexp
 
+from .. import argtypes
 from . import evaluate as intent_eval
 from . import predict as pr
 from .filter import IntentModel, Transitions, filter_step, make_intent_model, uniform_log_prior
@@ -161,6 +162,8 @@ def split_groups(groups, val_fraction: float, seed: int):
     and at least one left for training) go to validation, chosen by
     ``jax.random.permutation(PRNGKey(seed))``.
     """
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction!r}")
     groups = np.asarray(groups)
     unique, inverse = np.unique(groups, return_inverse=True)
     if unique.size < 2:
@@ -1009,14 +1012,14 @@ def add_refine_command(subparsers) -> None:
     s.add_argument("--frame", default="world", choices=["world", "road"], help="coordinates of --tracks")
     s.add_argument("--pfts", "--library", dest="library", default=None,
                    help="start from this library .npz (default: fit the demonstrations or tracks)")
-    s.add_argument("--steps", type=int, default=FULL.steps)
-    s.add_argument("--lr", type=float, default=FULL.lr)
+    s.add_argument("--steps", type=argtypes.positive_int, default=FULL.steps)
+    s.add_argument("--lr", type=argtypes.positive_float, default=FULL.lr)
     s.add_argument("--seed", type=int, default=FULL.seed)
-    s.add_argument("--patience", type=int, default=FULL.patience)
-    s.add_argument("--batch-size", type=int, default=FULL.batch_size)
-    s.add_argument("--eval-every", type=int, default=FULL.eval_every)
-    s.add_argument("--stride", type=int, default=FULL.stride)
-    s.add_argument("--val-fraction", type=float, default=FULL.val_fraction)
+    s.add_argument("--patience", type=argtypes.positive_int, default=FULL.patience)
+    s.add_argument("--batch-size", type=argtypes.positive_int, default=FULL.batch_size)
+    s.add_argument("--eval-every", type=argtypes.positive_int, default=FULL.eval_every)
+    s.add_argument("--stride", type=argtypes.positive_int, default=FULL.stride)
+    s.add_argument("--val-fraction", type=argtypes.open_fraction, default=FULL.val_fraction)
     s.add_argument("--report", default=None, help="instead: write refine.json and "
                    "real_eval.json to this directory")
     s.add_argument("--figures", default="figures", help="with --report: figure directory")

@@ -51,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 
+from .. import argtypes
 from ..config import ScenarioConfig, load_config, replace
 from ..intent.filter import filter_step, uniform_log_prior
 from ..intent.from_config import fit_library, horizon_steps, intent_model
@@ -389,16 +390,6 @@ def plot_profile(records: list[dict], path) -> None:
     plt.close(fig)
 
 
-def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
-    return values
-
-
 def _cmd_profile(args) -> int:
     run_profile(args.agents, args.horizons, args.repeats, args.budget_s, args.out, config=args.config,
                 planner=args.planner, demos_per_maneuver=args.demos_per_maneuver, max_nodes=args.max_nodes,
@@ -410,16 +401,16 @@ def _cmd_profile(args) -> int:
 def add_profile_command(subparsers) -> argparse.ArgumentParser:
     """Register ``jaxrisk profile`` on an ``argparse`` subparsers object; returns its parser."""
     s = subparsers.add_parser("profile", help="planning time against horizon and number of agents (Fig. 7)")
-    s.add_argument("--agents", type=_int_list, default=(1, 2, 3, 4, 5), help="comma-separated (default 1,2,3,4,5)")
-    s.add_argument("--horizons", type=_int_list, default=(1, 2, 3, 4), help="comma-separated (default 1,2,3,4)")
-    s.add_argument("--repeats", type=int, default=10, help="representative states per cell (default 10)")
-    s.add_argument("--budget-s", type=float, default=60.0, help="per-cell budget for the first plan (default 60)")
+    s.add_argument("--agents", type=argtypes.positive_ints, default=(1, 2, 3, 4, 5), help="comma-separated (default 1,2,3,4,5)")
+    s.add_argument("--horizons", type=argtypes.positive_ints, default=(1, 2, 3, 4), help="comma-separated (default 1,2,3,4)")
+    s.add_argument("--repeats", type=argtypes.positive_int, default=10, help="representative states per cell (default 10)")
+    s.add_argument("--budget-s", type=argtypes.positive_float, default=60.0, help="per-cell budget for the first plan (default 60)")
     s.add_argument("--out", required=True, help="directory for planning_time.json and planning_time.png")
     s.add_argument("--config", default=str(DEFAULT_CONFIG), help="lane-change TOML (default configs/lane_change.toml)")
     s.add_argument("--planner", choices=SOLVERS, default="rao_star")
     s.add_argument("--distribution", choices=DISTRIBUTIONS, default="recognized",
                    help="agents' belief: the recognizer's, or uniform over maneuvers (worst case for the search)")
-    s.add_argument("--demos-per-maneuver", type=int, default=DEFAULT_DEMOS_PER_MANEUVER)
-    s.add_argument("--max-nodes", type=int, default=DEFAULT_MAX_NODES, help="search-node cap of one plan (memory)")
+    s.add_argument("--demos-per-maneuver", type=argtypes.positive_int, default=DEFAULT_DEMOS_PER_MANEUVER)
+    s.add_argument("--max-nodes", type=argtypes.positive_int, default=DEFAULT_MAX_NODES, help="search-node cap of one plan (memory)")
     s.set_defaults(func=_cmd_profile)
     return s

@@ -1,0 +1,72 @@
+"""argparse ``type=`` validators shared by the command-line registrations: a bad value is
+rejected by argparse (exit 2, the option named) before any work starts."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def names(text: str) -> list[str]:
+    """Comma-separated names, blanks dropped."""
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def floats(text: str) -> list[float]:
+    """Comma-separated numbers."""
+    try:
+        return [float(x) for x in names(text)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def positive_ints(text: str) -> tuple[int, ...]:
+    """Comma-separated integers >= 1 (at least one)."""
+    try:
+        values = tuple(int(x) for x in names(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values
+
+
+def positive_int(text: str) -> int:
+    """One integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """One finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def open_fraction(text: str) -> float:
+    """One number strictly between 0 and 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 < value < 1.0:  # NaN fails too
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
+    return value
+
+
+def probabilities(text: str) -> list[float]:
+    """Comma-separated numbers in [0, 1] (at least one), e.g. risk bounds."""
+    values = floats(text)
+    if not values or not all(0.0 <= v <= 1.0 for v in values):  # NaN fails too
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers in [0, 1], got {text!r}")
+    return values
