@@ -42,26 +42,24 @@ def positive_int(text: str) -> int:
     return value
 
 
-def positive_float(text: str) -> float:
-    """One finite number > 0."""
+def _number(text: str, ok, what: str) -> float:
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    if not ok(value):  # every test below fails on NaN
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return value
+
+
+def positive_float(text: str) -> float:
+    """One finite number > 0."""
+    return _number(text, lambda v: 0.0 < v < math.inf, "a finite number > 0")
 
 
 def open_fraction(text: str) -> float:
     """One number strictly between 0 and 1."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not 0.0 < value < 1.0:  # NaN fails too
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
-    return value
+    return _number(text, lambda v: 0.0 < v < 1.0, "a number in (0, 1)")
 
 
 def probabilities(text: str) -> list[float]:
