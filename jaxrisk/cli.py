@@ -153,6 +153,7 @@ def _cmd_reproduce(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxrisk", description=__doc__.splitlines()[0] + " Risk-bounded planning among uncertain drivers.")
+    p.add_argument("--traceback", action="store_true", help="on an error, show the Python traceback")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("validate-config", help="check scenario TOML files")
@@ -232,11 +233,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run a command. Invalid input (ValueError, which ConfigError and TrackFormatError are, and
+    files that cannot be read) ends with its message and exit status 2; ``--traceback`` shows
+    where it was raised instead."""
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ConfigError as exc:
+    except (ValueError, OSError) as exc:
+        if args.traceback:
+            raise
         print(f"error: {exc}", file=sys.stderr)
+        if not isinstance(exc, ConfigError):
+            print("(run with --traceback to see where)", file=sys.stderr)
         return 2
 
 

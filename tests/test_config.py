@@ -90,3 +90,15 @@ def test_cli_rejects_bad_numbers_of_profile_and_refine(argv, named, capsys):
         main(argv + ["--out", "unused"])
     assert exc.value.code == 2
     assert named in capsys.readouterr().err
+
+
+def test_cli_reports_input_errors_without_traceback(tmp_path, capsys):
+    # A missing file and demonstrations of the wrong scenario: one "error:" line and status 2;
+    # --traceback re-raises the original exception.
+    missing = tmp_path / "none.npz"
+    assert main(["fit", "--config", str(CONFIGS / "left_turn.toml"), "--demos", str(missing), "--out", "x"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and str(missing) in err and "Traceback" not in err
+    with pytest.raises(FileNotFoundError):
+        main(["--traceback", "fit", "--config", str(CONFIGS / "left_turn.toml"), "--demos", str(missing),
+              "--out", "x"])
