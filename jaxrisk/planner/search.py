@@ -270,7 +270,7 @@ class _Node:
 class _Edge:
     """One action (AND node) of an expanded belief node."""
 
-    __slots__ = ("parent", "index", "action", "cost", "missing", "probs", "children")
+    __slots__ = ("parent", "index", "action", "cost", "missing", "probs", "children", "leaf_sums")
 
     def __init__(self, parent, index, action, cost, missing, probs):
         self.parent = parent
@@ -280,6 +280,9 @@ class _Edge:
         self.missing = missing
         self.probs = probs
         self.children = []
+        # (sum_i p_i r(b_i), sum_i p_i h(b_i)) when every child is terminal: those never change,
+        # so the edge keeps their sums and no child nodes (see _RaoStar._expand).
+        self.leaf_sums = None
 
 
 class _RaoStar:
@@ -367,11 +370,21 @@ class _RaoStar:
         for index, action in enumerate(actions):
             probs, keys, missing = checked_outcomes(self.problem, node.key, action)
             edge = _Edge(node, index, action, action_cost(self.problem, node.key, action), missing, probs)
-            edge.children = [
-                self._new_node(key, edge, p, node.reach * p, node.order + ((index, slot),))
-                for slot, (p, key) in enumerate(zip(probs, keys))
-            ]
-            weighted = sum(p * c.er for p, c in zip(probs, edge.children))
+            if all(self.problem.is_terminal(key) for key in keys):
+                # The common case at the horizon: the children's values and risks are final, so
+                # only their sums are kept (same left-to-right sums as the backup would form).
+                weighted = value = 0.0
+                for p, key in zip(probs, keys):
+                    weighted += p * node_risk(self.problem, key)
+                    value += p * node_heuristic(self.problem, key)
+                self.evaluations += len(keys)
+                edge.leaf_sums = (weighted, value)
+            else:
+                edge.children = [
+                    self._new_node(key, edge, p, node.reach * p, node.order + ((index, slot),))
+                    for slot, (p, key) in enumerate(zip(probs, keys))
+                ]
+                weighted = sum(p * c.er for p, c in zip(probs, edge.children))
             # Admissible er(b, a) already over the bound: RAO* discards the action for good.
             if combine_risk(node.risk, missing, weighted) <= bound:
                 node.edges.append(edge)
@@ -380,15 +393,20 @@ class _RaoStar:
         """Bellman backup over the actions that meet ``bound``."""
         best, best_key = None, None
         for edge in node.edges:
-            # One pass over the children (this is the search's inner loop); the sums run left
-            # to right from 0, as sum() would.
-            weighted = value = 0.0
-            for p, c in zip(edge.probs, edge.children):
-                if c.dead:
-                    break
-                weighted += p * c.er
-                value += p * c.value
+            dead_child = False
+            if edge.leaf_sums is not None:
+                weighted, value = edge.leaf_sums
             else:
+                # One pass over the children (this is the search's inner loop); the sums run
+                # left to right from 0, as sum() would.
+                weighted = value = 0.0
+                for p, c in zip(edge.probs, edge.children):
+                    if c.dead:
+                        dead_child = True
+                        break
+                    weighted += p * c.er
+                    value += p * c.value
+            if not dead_child:
                 er = combine_risk(node.risk, edge.missing, weighted)
                 if er <= bound:
                     key = (edge.cost + value, er, edge.index)  # lower cost, then lower risk, then earlier action
