@@ -285,6 +285,22 @@ class _Edge:
         self.leaf_sums = None
 
 
+def _edge_sums(edge):
+    """(sum_i p_i er(b_i), sum_i p_i V(b_i)) over an edge's children, or None when one is dead.
+
+    One pass over the children (the search's inner loop); the sums run left to right from 0, as
+    sum() would, so they equal ``leaf_sums`` formed at expansion for all-terminal edges."""
+    if edge.leaf_sums is not None:
+        return edge.leaf_sums
+    weighted = value = 0.0
+    for p, c in zip(edge.probs, edge.children):
+        if c.dead:
+            return None
+        weighted += p * c.er
+        value += p * c.value
+    return weighted, value
+
+
 class _RaoStar:
     """Search state of one ``rao_star`` call.
 
@@ -393,25 +409,16 @@ class _RaoStar:
         """Bellman backup over the actions that meet ``bound``."""
         best, best_key = None, None
         for edge in node.edges:
-            dead_child = False
-            if edge.leaf_sums is not None:
-                weighted, value = edge.leaf_sums
-            else:
-                # One pass over the children (this is the search's inner loop); the sums run
-                # left to right from 0, as sum() would.
-                weighted = value = 0.0
-                for p, c in zip(edge.probs, edge.children):
-                    if c.dead:
-                        dead_child = True
-                        break
-                    weighted += p * c.er
-                    value += p * c.value
-            if not dead_child:
-                er = combine_risk(node.risk, edge.missing, weighted)
-                if er <= bound:
-                    key = (edge.cost + value, er, edge.index)  # lower cost, then lower risk, then earlier action
-                    if best_key is None or key < best_key:
-                        best, best_key = edge, key
+            sums = _edge_sums(edge)
+            if sums is None:
+                continue
+            weighted, value = sums
+            er = combine_risk(node.risk, edge.missing, weighted)
+            if er > bound:
+                continue
+            key = (edge.cost + value, er, edge.index)  # lower cost, then lower risk, then earlier action
+            if best_key is None or key < best_key:
+                best, best_key = edge, key
         if best is None:
             node.dead, node.value, node.er, node.best = True, math.inf, 1.0, None
         else:
