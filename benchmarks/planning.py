@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine, write_json  # noqa: E402
 
 from jaxrisk.config import load_config  # noqa: E402
-from jaxrisk.planner import profile  # noqa: E402
+from jaxrisk.experiments import profile  # noqa: E402
 from jaxrisk.world.scenario import Scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -19,8 +19,9 @@ import numpy as np
 
 from common import machine, write_json
 from jaxrisk.data import gps_lane_changes as gl
-from jaxrisk.data import real_eval
+from jaxrisk.experiments import real_eval
 from jaxrisk.intent import refine as rf
+from jaxrisk.intent import windows as wn
 from jaxrisk.intent import tubes
 from jaxrisk.world.demos import Demonstrations
 
@@ -38,16 +39,16 @@ def synthetic_problem():
     demos = Demonstrations(positions=np.asarray(pos), lengths=np.asarray(lens),
                               maneuver=np.asarray(man), seeds=np.arange(len(lens)),
                               maneuver_names=tubes.SYNTHETIC_MANEUVERS, control_period=0.2)
-    train_idx, val_idx = rf.split_groups(np.arange(len(lens)), 0.2, 0)
-    make = lambda idx: rf.make_windows(demos.subset(idx), WINDOW, HORIZON, 2)
+    train_idx, val_idx = wn.split_groups(np.arange(len(lens)), 0.2, 0)
+    make = lambda idx: wn.make_windows(demos.subset(idx), WINDOW, HORIZON, 2)
     return lib, make(train_idx), make(val_idx), ["straight", "hold", "straight"]
 
 
 def gps_problem():
     got = gl.load_windows(real_eval.DATA_ROOT, gl.TRAIN_TRIPS)
     lib = tubes.build_library_from(got.demos, cov_floor=real_eval.COV_FLOOR)
-    train_idx, val_idx = rf.split_groups(real_eval._groups(got.meta), 0.2, 0)
-    make = lambda idx: rf.make_windows(got.demos.subset(idx), real_eval.WINDOW,
+    train_idx, val_idx = wn.split_groups(real_eval._groups(got.meta), 0.2, 0)
+    make = lambda idx: wn.make_windows(got.demos.subset(idx), real_eval.WINDOW,
                                        real_eval.HORIZON, 1)
     return lib, make(train_idx), make(val_idx), list(real_eval.SUCCESSORS)
 

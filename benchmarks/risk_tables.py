@@ -77,7 +77,7 @@ def timed(fn, repeats):
 def bench(horizon, num_samples, batch, mode, repeats):
     rng = np.random.default_rng(horizon * 1000 + batch)
     draws = agent_branch_draws(jax.random.key(0), N_AGENTS, N_BRANCHES, num_samples)
-    static = dict(num_maneuvers=N_MANEUVERS, steps_per_decision=STEPS_PER_DECISION, horizon=horizon)
+    static = dict(num_maneuvers=N_MANEUVERS, decision_clocks=STEPS_PER_DECISION, horizon=horizon)
     mask = jnp.ones((batch, N_AGENTS), bool)
     egos = jnp.asarray(np.stack([ego_paths(horizon, rng) for _ in range(batch)]))
     preds = jax.tree.map(lambda *x: jnp.stack(x), *[prediction(horizon, rng) for _ in range(batch)])
@@ -127,7 +127,7 @@ def main():
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
-            json.dump(dict(machine=machine, sizes=dict(agents=N_AGENTS, maneuvers=N_MANEUVERS, branches=N_BRANCHES, actions=N_ACTIONS, steps_per_decision=STEPS_PER_DECISION), results=rows), f, indent=2)
+            json.dump(dict(machine=machine, sizes=dict(agents=N_AGENTS, maneuvers=N_MANEUVERS, branches=N_BRANCHES, actions=N_ACTIONS, decision_clocks=STEPS_PER_DECISION), results=rows), f, indent=2)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,8 @@ import numpy as np
 
 from common import machine, write_json
 from jaxrisk.config import load_config
-from jaxrisk.experiments.loop import ClosedLoop, PlannerSpec
+from jaxrisk.experiments.loop import ClosedLoop
+from jaxrisk.experiments.planners import PlannerSpec
 from jaxrisk.experiments.sweep import trial_keys
 from jaxrisk.intent.from_config import intent_model, library_for
 

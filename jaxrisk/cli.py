@@ -1,19 +1,39 @@
-"""The ``jaxrisk`` command line."""
+"""The ``jaxrisk`` command line: every command's options and output, nothing else.
+
+Commands import the experiment and library modules they run when they run, so ``jaxrisk
+--help`` and ``jaxrisk validate-config`` start without loading JAX.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 from . import argtypes
 from .config import ConfigError, load_config
+from .options import CovSource, SolverName, TrackFrame, values
+
+BUILTIN_PLANNERS = ("ours", "ours_exact", "conservative", "risky", "acceleration_based")
+"""The names of ``jaxrisk.experiments.planners.BUILTIN`` (a test keeps the two equal), here so
+that the parser needs no import of the experiments."""
+
+DISTRIBUTIONS = ("recognized", "uniform")
+"""``jaxrisk.experiments.profile.DISTRIBUTIONS`` (a test keeps the two equal)."""
 
 
 def _cmd_validate(args) -> int:
     for path in args.files:
         cfg = load_config(path)
         print(f"{path}: ok ({cfg.kind}, {cfg.agents.count} agent(s), control period {cfg.world.control_period_s} s)")
+    return 0
+
+
+def _cmd_show_config(args) -> int:
+    from .config import config_path
+
+    sys.stdout.write(config_path(args.name).read_text())
     return 0
 
 
@@ -32,8 +52,8 @@ def _cmd_demos(args) -> int:
 
 
 def _cmd_plot_scenario(args) -> int:
+    from .experiments.figures import plot_scenario
     from .world.demos import generate_demonstrations, load_demonstrations
-    from .world.plot import plot_scenario
 
     cfg = load_config(args.config)
     if args.demos:
@@ -46,13 +66,19 @@ def _cmd_plot_scenario(args) -> int:
 
 
 def _planner_names(text: str) -> list[str]:
-    from .experiments.loop import PLANNERS
-
     names = argtypes.names(text)
-    unknown = [n for n in names if n not in PLANNERS]
+    unknown = [n for n in names if n not in BUILTIN_PLANNERS]
     if not names or unknown:
-        raise argparse.ArgumentTypeError(f"unknown planner(s) {unknown or text!r}; expected some of {', '.join(PLANNERS)}")
+        raise argparse.ArgumentTypeError(
+            f"unknown planner(s) {unknown or text!r}; expected some of {', '.join(BUILTIN_PLANNERS)}")
     return names
+
+
+def _plugin_ref(text: str) -> str:
+    module, sep, attr = text.partition(":")
+    if not (module and sep and attr):
+        raise argparse.ArgumentTypeError(f"expected module:Class, got {text!r}")
+    return text
 
 
 def _model(args, cfg):
@@ -74,20 +100,24 @@ def _cmd_fit(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
+    from .experiments.planners import PlannerSpec
     from .experiments.sweep import run_sweep, spec_list
 
     cfg = load_config(args.config)
-    specs = spec_list(args.planners, args.risk_bounds or [cfg.planner.risk_bound])
+    bounds = args.risk_bounds or [cfg.planner.risk_bound]
+    specs = spec_list(args.planners if args.planners is not None else ([] if args.planner_plugin else ["ours"]),
+                      bounds)
+    specs += [PlannerSpec(ref, b, plugin=ref) for ref in args.planner_plugin for b in bounds]
     res = run_sweep(cfg, _model(args, cfg), specs, trials=args.trials or cfg.experiment.trials,
                     seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
                     chunk=args.chunk, resume=args.resume)
-    for row in res["rows"]:
-        ct = row["completion_time_s"]["mean"]
-        print(f"{row['label']:<32} success {100 * row['success_rate']:6.2f} % "
-              f"[{100 * row['success_ci95'][0]:.2f}, {100 * row['success_ci95'][1]:.2f}]  "
-              f"completion {'-' if ct is None else f'{ct:.2f} s'}  fallback steps {row['fallback_steps']}  "
-              f"planning median {row['planning_time_ms']['median']:.2f} ms")
-    print(f"wrote {args.out}/results.json and trials.csv ({res['wall_time_s']:.1f} s)")
+    for row in res.rows:
+        ct = row.completion_time_s.mean
+        print(f"{row.label:<32} success {100 * row.success_rate:6.2f} % "
+              f"[{100 * row.success_ci95[0]:.2f}, {100 * row.success_ci95[1]:.2f}]  "
+              f"completion {'-' if ct is None else f'{ct:.2f} s'}  fallback steps {row.fallback_steps}  "
+              f"planning median {row.planning_time_ms.median:.2f} ms")
+    print(f"wrote {args.out}/results.json and trials.csv ({res.wall_time_s:.1f} s)")
     return 0
 
 
@@ -98,19 +128,18 @@ def _cmd_risk_sweep(args) -> int:
     sweep = run_risk_sweep(cfg, _model(args, cfg), args.bounds, trials=args.trials or cfg.experiment.trials,
                            seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
                            chunk=args.chunk, resume=args.resume)
-    for row, cal in zip(sweep["rows"], sweep["calibration"]):
-        print(f"Delta={row['risk_bound']:<8g} success {100 * row['success_rate']:6.2f} %  completion "
-              f"{row['completion_time_s']['mean'] or float('nan'):.2f} s  observed collisions "
-              f"{cal['observed_collision_rate']:.4f} {cal['observed_ci95']}  claimed (chained) "
-              f"{cal['claimed']['chained_trial_mean']:.2e}")
+    for row, cal in zip(sweep.rows, sweep.calibration):
+        print(f"Delta={row.risk_bound:<8g} success {100 * row.success_rate:6.2f} %  completion "
+              f"{row.completion_time_s.mean or float('nan'):.2f} s  observed collisions "
+              f"{cal.observed_collision_rate:.4f} {cal.observed_ci95}  claimed (chained) "
+              f"{cal.claimed.chained_trial_mean:.2e}")
     print(f"wrote {args.out}/risk_sweep.json and risk_sweep.png")
     return 0
 
 
 def _cmd_plot_trial(args) -> int:
-    import json
-
-    from .experiments.figures import plot_trial
+    from .config import shipped_configs
+    from .experiments.figures import animate_trial, plot_trial
     from .experiments.sweep import load_row
 
     root = Path(args.results)
@@ -118,28 +147,112 @@ def _cmd_plot_trial(args) -> int:
     row = args.row or manifest["rows"][0]
     if row not in manifest["rows"]:
         raise SystemExit(f"error: row {row!r} not in {manifest['rows']}")
-    from .experiments.reproduce import CONFIGS
-
-    if not args.config and manifest["scenario"] not in CONFIGS:
-        raise SystemExit(f"error: scenario {manifest['scenario']!r} has no default config; pass --config")
-    cfg = load_config(args.config or CONFIGS[manifest["scenario"]])
+    if not args.config and manifest["scenario"] not in shipped_configs():
+        raise SystemExit(f"error: scenario {manifest['scenario']!r} has no shipped config; pass --config")
+    cfg = load_config(args.config or manifest["scenario"])
     data = load_row(root / "chunks" / row)
-    if not 0 <= args.trial < data["outcome"].shape[0]:
-        raise SystemExit(f"error: trial {args.trial} not in 0..{data['outcome'].shape[0] - 1}")
+    if not 0 <= args.trial < data.trials:
+        raise SystemExit(f"error: trial {args.trial} not in 0..{data.trials - 1}")
     plot_trial(cfg, data, args.trial, row, args.out)
     print(f"wrote {args.out}")
     if args.gif:
-        from .experiments.figures import animate_trial
-
         animate_trial(cfg, data, args.trial, row, args.gif)
         print(f"wrote {args.gif}")
+    return 0
+
+
+def _cmd_intent(args) -> int:
+    from .experiments.intent_eval import evaluate, summary_line
+    from .intent.from_config import library_from_tracks
+    from .intent.tubes import load_library
+
+    cfg = load_config(args.config)
+    lib, source = None, "demonstrations"
+    if args.pfts:
+        lib, source = load_library(args.pfts), str(args.pfts)
+    elif args.tracks:
+        lib, source = library_from_tracks(cfg, args.tracks, args.frame), str(args.tracks)
+    result = evaluate(cfg, cov_source=args.likelihood_cov, seed=args.seed, lib=lib, source=source)
+    path = Path(args.out) / "intent.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2))
+    print(summary_line(result) + f" -> {path}")
+    return 0
+
+
+def _cmd_profile(args) -> int:
+    from .experiments.profile import run_profile
+
+    run_profile(args.agents, args.horizons, args.repeats, args.budget_s, args.out, config=args.config,
+                planner=args.planner, demos_per_maneuver=args.demos_per_maneuver, max_nodes=args.max_nodes,
+                distribution=args.distribution)
+    print(f"wrote {Path(args.out) / 'planning_time.json'} and {Path(args.out) / 'planning_time.png'}")
+    return 0
+
+
+def _cmd_refine(args) -> int:
+    import numpy as np
+
+    from .experiments.refine_report import config_demos, run_refine_report
+    from .intent.from_config import demos_from_tracks, fit_library, horizon_periods
+    from .intent.refine import refine
+    from .intent.tubes import load_library, save_library
+    from .intent.windows import make_windows, split_groups
+    from .world.demos import load_demonstrations
+
+    if args.report:
+        run_refine_report(args.report, args.figures, quick=args.quick)
+        return 0
+    if not args.config or not args.out:
+        raise SystemExit("jaxrisk refine: --config and --out are required without --report")
+    cfg = load_config(args.config)
+    e, i = cfg.experiment, cfg.intent
+    if args.tracks:
+        demos = demos_from_tracks(cfg, args.tracks, args.frame)
+    elif args.demos:
+        demos = load_demonstrations(args.demos)
+    else:
+        demos = config_demos(cfg, e.demo_seed, e.demos_per_maneuver, None)
+    lib = load_library(args.library) if args.library else fit_library(cfg, demos)
+    w, h = i.window, horizon_periods(cfg)
+    train_idx, val_idx = split_groups(np.arange(len(demos.lengths)), args.val_fraction, args.seed)
+    train = make_windows(demos.subset(train_idx), w, h, args.stride)
+    val = make_windows(demos.subset(val_idx), w, h, args.stride)
+    refined, report = refine(lib, train, val, steps=args.steps, lr=args.lr, seed=args.seed,
+                             patience=args.patience, successors=list(i.successors),
+                             init_switch_prob=i.switch_prob, scheme=i.scheme,
+                             batch_size=args.batch_size, eval_every=args.eval_every)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_library(out, refined)
+    sidecar = out.with_suffix(".json")
+    sidecar.write_text(json.dumps(report.summary(), indent=2))
+    print(f"wrote {out} (refined library) and {sidecar} (report: temperature "
+          f"{report.temperature:.3f}, switch_prob {report.switch_prob:.4f}); validation "
+          f"objective {report.val_loss[0]:.4f} -> {report.val_loss.min():.4f} at step "
+          f"{report.best_step}; {report.steps_per_s:.1f} steps/s, "
+          f"{report.windows_per_s:.0f} windows/s")
+    return 0
+
+
+def _cmd_real_eval(args) -> int:
+    from .experiments.real_eval import data_available, format_result, real_eval, write_json
+
+    root = _gps_root(args)
+    if not data_available(root):
+        raise SystemExit(f"jaxrisk real-eval: {root} is not the gps-lane-changes folder")
+    result = real_eval(root, quick=args.quick, seed=args.seed)
+    path = Path(args.out) / "real_eval.json"
+    write_json(path, result)
+    print(format_result(result))
+    print(f"wrote {path}")
     return 0
 
 
 def _cmd_convert(args) -> int:
     from .data.gps_lane_changes import convert
 
-    result = convert(args.data, args.out)
+    result = convert(_gps_root(args), args.out)
     print(result.text)
     return 0
 
@@ -147,8 +260,99 @@ def _cmd_convert(args) -> int:
 def _cmd_reproduce(args) -> int:
     from .experiments.reproduce import reproduce
 
-    reproduce(Path(args.out), trials=args.trials, quick=args.quick)
+    reproduce(Path(args.out), trials=args.trials, quick=args.quick, figures=Path(args.figures))
     return 0
+
+
+def _add_sweep_commands(sub) -> None:
+    for name, func, helptext in (("sweep", _cmd_sweep, "closed-loop trials of planners x risk bounds"),
+                                 ("risk-sweep", _cmd_risk_sweep, "planner 'ours' across risk bounds (Fig. 5)")):
+        s = sub.add_parser(name, help=helptext)
+        s.add_argument("--config", required=True, help="scenario TOML, or a shipped config's name (left_turn)")
+        if name == "sweep":
+            s.add_argument("--planners", type=_planner_names, default=None,
+                           help=f"comma-separated: {','.join(BUILTIN_PLANNERS)} (default: ours, unless "
+                                "--planner-plugin is given)")
+            s.add_argument("--planner-plugin", type=_plugin_ref, action="append", default=[],
+                           metavar="MODULE:CLASS", help="a planner written outside the package "
+                           "(jaxrisk.experiments.planners.Planner); repeatable")
+            s.add_argument("--risk-bounds", type=argtypes.probabilities, default=None, help="default: planner.risk_bound")
+        else:
+            s.add_argument("--bounds", type=argtypes.probabilities, default=[0.0001, 0.001, 0.01, 0.1, 0.5, 0.99])
+        s.add_argument("--trials", type=argtypes.positive_int, default=None, help="default: experiment.trials")
+        s.add_argument("--seed", type=int, default=None, help="default: experiment.seed")
+        s.add_argument("--pfts", default=None, help="tube library .npz (default: fit on generated demos)")
+        s.add_argument("--chunk", type=argtypes.positive_int, default=250, help="trials per chunk written to disk")
+        s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+        s.add_argument("--out", required=True)
+        s.set_defaults(func=func)
+
+
+def _add_intent_commands(sub) -> None:
+    s = sub.add_parser("fit", help="learn flow tubes (Alg. 1) from demonstrations or recorded tracks")
+    s.add_argument("--config", required=True)
+    s.add_argument("--demos", default=None, help="demonstrations .npz (default: generate them)")
+    s.add_argument("--tracks", default=None, help="recorded tracks CSV (track_id,t,x,y,label)")
+    s.add_argument("--frame", default=TrackFrame.WORLD, choices=values(TrackFrame))
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=_cmd_fit)
+
+    s = sub.add_parser("intent", help="evaluate the intent recognizer (paper and held-out protocols)")
+    s.add_argument("--config", required=True, help="scenario TOML")
+    s.add_argument("--pfts", default=None, help="tube library .npz (default: fit the config's demonstrations)")
+    s.add_argument("--tracks", default=None, help="fit the tubes on recorded tracks CSV (track_id,t,x,y,label)")
+    s.add_argument("--frame", default=TrackFrame.WORLD, choices=values(TrackFrame), help="coordinates of --tracks")
+    s.add_argument("--out", required=True, help="directory for intent.json")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--likelihood-cov", default=CovSource.DISPLACEMENT, choices=values(CovSource))
+    s.set_defaults(func=_cmd_intent)
+
+    # The defaults are those of jaxrisk.experiments.refine_report.FULL (a test keeps them equal).
+    s = sub.add_parser("refine", help="refine flow tubes with optax (differentiable recognizer and predictor)")
+    s.add_argument("--config", help="scenario TOML")
+    s.add_argument("--out", help="refined library (.npz); the report goes next to it (.json)")
+    s.add_argument("--demos", default=None, help="demonstrations .npz (default: generate the "
+                   "config's demo_seed demonstrations)")
+    s.add_argument("--tracks", default=None, help="recorded tracks CSV (track_id,t,x,y,label) "
+                   "instead of demonstrations")
+    s.add_argument("--frame", default=TrackFrame.WORLD, choices=values(TrackFrame), help="coordinates of --tracks")
+    s.add_argument("--pfts", "--library", dest="library", default=None,
+                   help="start from this library .npz (default: fit the demonstrations or tracks)")
+    s.add_argument("--steps", type=argtypes.positive_int, default=600)
+    s.add_argument("--lr", type=argtypes.positive_float, default=0.05)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--patience", type=argtypes.positive_int, default=5)
+    s.add_argument("--batch-size", type=argtypes.positive_int, default=128)
+    s.add_argument("--eval-every", type=argtypes.positive_int, default=20)
+    s.add_argument("--stride", type=argtypes.positive_int, default=2)
+    s.add_argument("--val-fraction", type=argtypes.open_fraction, default=0.2)
+    s.add_argument("--report", default=None, help="instead: write refine.json and "
+                   "real_eval.json to this directory")
+    s.add_argument("--figures", default="figures", help="with --report: figure directory")
+    s.add_argument("--quick", action="store_true", help="with --report: a small smoke run")
+    s.set_defaults(func=_cmd_refine)
+
+
+def _gps_root(args) -> Path:
+    from .data.gps_lane_changes import DATA_ROOT
+
+    return Path(args.data) if args.data else DATA_ROOT
+
+
+def _add_data_commands(sub) -> None:
+    gps_help = "the gps-lane-changes folder (default: $JAXRISK_GPS_DATA, else ../shared/data/gps-lane-changes)"
+    s = sub.add_parser("real-eval", help="evaluate (and refine) flow tubes on the GPS lane-change recordings")
+    s.add_argument("--data", default=None, help=gps_help)
+    s.add_argument("--out", default="results", help="directory for real_eval.json")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--quick", action="store_true", help="small smoke run")
+    s.set_defaults(func=_cmd_real_eval)
+
+    s = sub.add_parser("convert", help="convert recordings to the generic tracks CSV")
+    s.add_argument("dataset", choices=["gps-lane-changes"])
+    s.add_argument("--data", default=None, help=gps_help)
+    s.add_argument("--out", required=True, help="directory for train.csv and test_<receiver>.csv")
+    s.set_defaults(func=_cmd_convert)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -156,9 +360,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--traceback", action="store_true", help="on an error, show the Python traceback")
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("validate-config", help="check scenario TOML files")
+    s = sub.add_parser("validate-config", help="check scenario TOML files (or shipped configs by name)")
     s.add_argument("files", nargs="+")
     s.set_defaults(func=_cmd_validate)
+
+    s = sub.add_parser("show-config", help="print a config's TOML (a shipped one by name: a starting point "
+                       "for your own)")
+    s.add_argument("name", help="left_turn, lane_change or a file")
+    s.set_defaults(func=_cmd_show_config)
 
     s = sub.add_parser("demos", help="roll out the driver models into demonstrations (.npz)")
     s.add_argument("--config", required=True)
@@ -173,59 +382,37 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True)
     s.set_defaults(func=_cmd_plot_scenario)
 
-    s = sub.add_parser("fit", help="learn flow tubes (Alg. 1) from demonstrations or recorded tracks")
-    s.add_argument("--config", required=True)
-    s.add_argument("--demos", default=None, help="demonstrations .npz (default: generate them)")
-    s.add_argument("--tracks", default=None, help="recorded tracks CSV (track_id,t,x,y,label)")
-    s.add_argument("--frame", default="world", choices=["world", "road"])
-    s.add_argument("--out", required=True)
-    s.set_defaults(func=_cmd_fit)
-
-    for name, func, helptext in (("sweep", _cmd_sweep, "closed-loop trials of planners x risk bounds"),
-                                 ("risk-sweep", _cmd_risk_sweep, "planner 'ours' across risk bounds (Fig. 5)")):
-        s = sub.add_parser(name, help=helptext)
-        s.add_argument("--config", required=True)
-        if name == "sweep":
-            s.add_argument("--planners", type=_planner_names, default=["ours"], help="comma-separated: ours,ours_exact,conservative,"
-                                                              "risky,acceleration_based")
-            s.add_argument("--risk-bounds", type=argtypes.probabilities, default=None, help="default: planner.risk_bound")
-        else:
-            s.add_argument("--bounds", type=argtypes.probabilities, default=[0.0001, 0.001, 0.01, 0.1, 0.5, 0.99])
-        s.add_argument("--trials", type=argtypes.positive_int, default=None, help="default: experiment.trials")
-        s.add_argument("--seed", type=int, default=None, help="default: experiment.seed")
-        s.add_argument("--pfts", default=None, help="tube library .npz (default: fit on generated demos)")
-        s.add_argument("--chunk", type=argtypes.positive_int, default=250, help="trials per chunk written to disk")
-        s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
-        s.add_argument("--out", required=True)
-        s.set_defaults(func=func)
+    _add_intent_commands(sub)
+    _add_sweep_commands(sub)
 
     s = sub.add_parser("plot-trial", help="figure of one trial of a sweep")
     s.add_argument("--results", required=True, help="a sweep's output directory")
     s.add_argument("--row", default=None, help="row name (default: the first), e.g. ours_delta0.001")
     s.add_argument("--trial", type=int, required=True)
     s.add_argument("--gif", default=None, help="also write an animated GIF of the trial here")
-    s.add_argument("--config", default=None, help="default: the scenario's config in configs/")
+    s.add_argument("--config", default=None, help="default: the shipped config of the sweep's scenario")
     s.add_argument("--out", required=True)
     s.set_defaults(func=_cmd_plot_trial)
 
-    from .data.gps_lane_changes import DATA_ROOT as GPS_ROOT
-    from .data.real_eval import add_real_eval_command
-    from .intent.evaluate import add_intent_command
-    from .intent.refine import add_refine_command
-    from .planner.profile import add_profile_command
+    s = sub.add_parser("profile", help="planning time against horizon and number of agents (Fig. 7)")
+    s.add_argument("--agents", type=argtypes.positive_ints, default=(1, 2, 3, 4, 5), help="comma-separated (default 1,2,3,4,5)")
+    s.add_argument("--horizons", type=argtypes.positive_ints, default=(1, 2, 3, 4), help="comma-separated (default 1,2,3,4)")
+    s.add_argument("--repeats", type=argtypes.positive_int, default=10, help="representative states per cell (default 10)")
+    s.add_argument("--budget-s", type=argtypes.positive_float, default=60.0, help="per-cell budget for the first plan (default 60)")
+    s.add_argument("--out", required=True, help="directory for planning_time.json and planning_time.png")
+    s.add_argument("--config", default="lane_change", help="lane-change TOML (default: the shipped lane_change)")
+    s.add_argument("--planner", choices=values(SolverName), default=SolverName.RAO_STAR)
+    s.add_argument("--distribution", choices=DISTRIBUTIONS, default="recognized",
+                   help="agents' belief: the recognizer's, or uniform over maneuvers (worst case for the search)")
+    s.add_argument("--demos-per-maneuver", type=argtypes.positive_int, default=30)
+    s.add_argument("--max-nodes", type=argtypes.positive_int, default=2_000_000, help="search-node cap of one plan (memory)")
+    s.set_defaults(func=_cmd_profile)
 
-    add_intent_command(sub)
-    add_profile_command(sub)
-    add_refine_command(sub)
-    add_real_eval_command(sub)
-    s = sub.add_parser("convert", help="convert recordings to the generic tracks CSV")
-    s.add_argument("dataset", choices=["gps-lane-changes"])
-    s.add_argument("--data", default=str(GPS_ROOT), help="the dataset's folder")
-    s.add_argument("--out", required=True, help="directory for train.csv and test_<receiver>.csv")
-    s.set_defaults(func=_cmd_convert)
+    _add_data_commands(sub)
 
     s = sub.add_parser("reproduce", help="regenerate every result and figure on the default configs")
     s.add_argument("--out", default="results", help="directory for result files (default: results/)")
+    s.add_argument("--figures", default="figures", help="directory for the figures (default: figures/)")
     s.add_argument("--trials", type=argtypes.positive_int, default=None, help="closed-loop trials per row (default: the configs')")
     s.add_argument("--quick", action="store_true", help="small profile grid and refinement (a smoke run)")
     s.set_defaults(func=_cmd_reproduce)

@@ -16,7 +16,10 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
+
+from .options import Reference, ScenarioKind, Scheme, SolverName, TubeFrame, values
 
 
 class ConfigError(ValueError):
@@ -127,15 +130,15 @@ class EgoConfig:
 class IntentConfig:
     window: int = _f(10, 2, 200, doc="observation window w (control periods)")
     tube_length: int = _f(0, 0, 10_000, doc="0: reference length (tube clock = control period)")
-    reference: str = "medoid"
+    reference: Reference = Reference.MEDOID
     cov_floor_m2: float = _positive(0.01)
     epsilon: float = _prob(1e-4, "prune discrete states below this probability")
-    scheme: str = "window"
+    scheme: Scheme = Scheme.WINDOW
     switch_prob: float = _prob(0.0)
     horizon_s: float = _positive(4.8)
     max_branches: int = _f(16, 1, 4096)
     successors: tuple[str, ...] = ("forward", "hold")
-    frame: str = "start"  # tube frame: "start" (relative to the start point) or "cruise" (lane change only)
+    frame: TubeFrame = TubeFrame.START  # "cruise": lane change only
 
 
 @dataclass(frozen=True)
@@ -149,7 +152,7 @@ class PlannerConfig:
     horizon: int = _f(2, 1, 8, doc="H, decision steps")
     decision_clocks: int = _f(12, 1, 1000, doc="c, control periods per decision step")
     risk_bound: float = _prob(0.001, "Delta")
-    solver: str = "rao_star"
+    solver: SolverName = SolverName.RAO_STAR
     max_expansions: int = _f(100_000, 1, None)
 
 
@@ -166,7 +169,7 @@ class ExperimentConfig:
 @dataclass(frozen=True)
 class ScenarioConfig:
     name: str
-    kind: str
+    kind: ScenarioKind
     world: WorldConfig = WorldConfig()
     agents: AgentsConfig = AgentsConfig()
     ego: EgoConfig = EgoConfig()
@@ -185,11 +188,8 @@ class ScenarioConfig:
         return dataclasses.asdict(self)
 
 
-SCENARIO_KINDS = ("left_turn", "lane_change")
-SOLVERS = ("rao_star", "exact")
-SCHEMES = ("window", "recursive", "paper")
-REFERENCES = ("medoid", "first", "longest")
-FRAMES = ("start", "cruise")
+SHIPPED = Path(__file__).resolve().parent / "configs"
+"""The configs that ship with the package (package data): ``load_config("left_turn")``."""
 
 
 def _type_name(tp) -> str:
@@ -229,6 +229,10 @@ def _convert(value, tp, where: str):
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where} must be an integer, got {value!r}")
         return value
+    if isinstance(tp, type) and issubclass(tp, StrEnum):
+        if not isinstance(value, str) or value not in values(tp):
+            raise ConfigError(f"{where} = {value!r} must be one of {values(tp)}")
+        return tp(value)
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where} must be a string, got {value!r}")
@@ -276,7 +280,6 @@ def _require(cond: bool, message: str):
 
 def _validate(cfg: ScenarioConfig) -> None:
     """Cross-field checks that single-field ranges cannot express."""
-    _require(cfg.kind in SCENARIO_KINDS, f"kind = {cfg.kind!r} must be one of {SCENARIO_KINDS}")
     _require(cfg.geometry is not None, f"[{cfg.kind}] table is required for kind = {cfg.kind!r}")
     other = "lane_change" if cfg.kind == "left_turn" else "left_turn"
     _require(getattr(cfg, other) is None, f"[{other}] table is not allowed for kind = {cfg.kind!r}")
@@ -301,16 +304,12 @@ def _validate(cfg: ScenarioConfig) -> None:
         _require(c > 0, f"ego.action_costs[{i}] = {c} must be > 0")
     _require(e.fallback_action in e.actions, f"ego.fallback_action = {e.fallback_action!r} must be one of {list(e.actions)}")
     i = cfg.intent
-    _require(i.reference in REFERENCES, f"intent.reference = {i.reference!r} must be one of {REFERENCES}")
-    _require(i.scheme in SCHEMES, f"intent.scheme = {i.scheme!r} must be one of {SCHEMES}")
-    _require(i.frame in FRAMES, f"intent.frame = {i.frame!r} must be one of {FRAMES}")
     _require(i.frame == "start" or cfg.kind == "lane_change",
              f"intent.frame = 'cruise' needs a straight road (kind lane_change), not {cfg.kind}")
     _require(len(i.successors) == len(a.maneuvers),
              f"intent.successors has {len(i.successors)} entries for {len(a.maneuvers)} maneuvers")
     for k, s in enumerate(i.successors):
         _require(s in a.maneuvers or s == "hold", f"intent.successors[{k}] = {s!r} is not a maneuver or 'hold'")
-    _require(cfg.planner.solver in SOLVERS, f"planner.solver = {cfg.planner.solver!r} must be one of {SOLVERS}")
     h_steps = round(i.horizon_s / cfg.world.control_period_s)
     _require(h_steps >= cfg.planner.horizon * cfg.planner.decision_clocks,
              f"intent.horizon_s = {i.horizon_s} covers {h_steps} control periods, fewer than "
@@ -324,9 +323,27 @@ def _validate(cfg: ScenarioConfig) -> None:
             _require(0 <= lane < g.num_lanes, f"lane_change.agent_lanes[{k}] = {lane} must be in [0, {g.num_lanes})")
 
 
+def shipped_configs() -> tuple[str, ...]:
+    """Names of the configs shipped with the package (``left_turn``, ``lane_change``)."""
+    return tuple(sorted(p.stem for p in SHIPPED.glob("*.toml")))
+
+
+def config_path(path_or_name: str | Path) -> Path:
+    """A config file: ``path_or_name`` itself when it exists (or looks like a path), else the
+    shipped config of that name."""
+    path = Path(path_or_name)
+    if path.exists() or path.suffix or len(path.parts) > 1:
+        return path
+    if path.name in shipped_configs():
+        return SHIPPED / f"{path.name}.toml"
+    raise ConfigError(f"{path_or_name}: no such file, and no shipped config of that name "
+                      f"(shipped: {', '.join(shipped_configs())})")
+
+
 def load_config(path: str | Path) -> ScenarioConfig:
-    """Load and validate a scenario TOML file; raises ConfigError naming the file and field."""
-    path = Path(path)
+    """Load and validate a scenario TOML file, or a shipped config by name (``left_turn``);
+    raises ConfigError naming the file and field."""
+    path = config_path(path)
     try:
         with path.open("rb") as fh:
             table = tomllib.load(fh)

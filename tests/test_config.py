@@ -2,10 +2,11 @@ import re
 
 import pytest
 
+from jaxrisk import cli
 from jaxrisk.cli import main
-from jaxrisk.config import ConfigError, load_config
-
-from .conftest import CONFIGS
+from jaxrisk.config import SHIPPED as CONFIGS
+from jaxrisk.config import ConfigError, load_config, shipped_configs
+from jaxrisk.options import Scheme, SolverName
 
 
 def _write(tmp_path, text, old, new):
@@ -102,3 +103,35 @@ def test_cli_reports_input_errors_without_traceback(tmp_path, capsys):
     with pytest.raises(FileNotFoundError):
         main(["--traceback", "fit", "--config", str(CONFIGS / "left_turn.toml"), "--demos", str(missing),
               "--out", "x"])
+
+
+def test_shipped_configs_load_by_name_and_path(tmp_path, monkeypatch):
+    assert shipped_configs() == ("lane_change", "left_turn")
+    monkeypatch.chdir(tmp_path)  # names resolve wherever the user is
+    by_name = load_config("left_turn")
+    assert by_name == load_config(CONFIGS / "left_turn.toml")
+    assert by_name.intent.scheme == Scheme.WINDOW == "window" and by_name.planner.solver is SolverName.RAO_STAR
+    with pytest.raises(ConfigError, match="no shipped config of that name"):
+        load_config("left_trun")
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config("missing/left_turn.toml")
+
+
+def test_string_options_name_the_field_and_the_choices(tmp_path):
+    bad = _write(tmp_path, (CONFIGS / "left_turn.toml").read_text(), 'scheme = "window"', 'scheme = "magic"')
+    with pytest.raises(ConfigError, match=r"intent.scheme = 'magic' must be one of \('window', 'recursive', 'paper'\)"):
+        load_config(bad)
+
+
+def test_command_line_lists_match_the_library():
+    from jaxrisk.experiments import planners, profile, refine_report
+
+    assert cli.BUILTIN_PLANNERS == planners.BUILTIN
+    assert cli.DISTRIBUTIONS == profile.DISTRIBUTIONS
+    refine = cli.build_parser().parse_args(["refine", "--config", "left_turn", "--out", "x"])
+    full = refine_report.FULL
+    assert (refine.steps, refine.lr, refine.seed, refine.patience, refine.batch_size, refine.eval_every,
+            refine.stride, refine.val_fraction) == (full.steps, full.lr, full.seed, full.patience, full.batch_size,
+                                                   full.eval_every, full.stride, full.val_fraction)
+    prof = cli.build_parser().parse_args(["profile", "--out", "x"])
+    assert (prof.demos_per_maneuver, prof.max_nodes) == (profile.DEFAULT_DEMOS_PER_MANEUVER, profile.DEFAULT_MAX_NODES)

@@ -5,12 +5,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrisk.experiments.loop import ClosedLoop, PlannerSpec, fixed_maneuver_posterior
+from jaxrisk.experiments.loop import ClosedLoop
+from jaxrisk.experiments.planners import PlannerSpec
+from jaxrisk.experiments.results import SweepResult
 from jaxrisk.experiments.sweep import chained_claim, run_sweep, spec_list, trial_keys
 from jaxrisk.intent.from_config import fit_library, intent_model
+from jaxrisk.intent.perception import fixed_maneuver_posterior
 from jaxrisk.world.demos import generate_demonstrations
 
 TRIALS = 6
+
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +35,8 @@ def sweep_dir(tmp_path_factory, left_turn_cfg, lt_model):
 def test_sweep_writes_valid_results(sweep_dir):
     out, results = sweep_dir
     on_disk = json.loads((out / "results.json").read_text())
-    assert on_disk["rows"] == json.loads(json.dumps(results["rows"]))
+    assert on_disk == json.loads(json.dumps(results.to_json()))
+    assert SweepResult.from_json(on_disk) == results
     for key in ("scenario", "trials", "seed", "config", "rows", "wall_time_s", "versions"):
         assert key in on_disk
     for row in on_disk["rows"]:
@@ -53,8 +59,8 @@ def test_resume_gives_the_same_numbers(tmp_path, sweep_dir, left_turn_cfg, lt_mo
     run_sweep(left_turn_cfg, lt_model, specs[:1], trials=3, seed=3, out_dir=part, chunk=3)
     (part / "sweep.json").unlink()
     resumed = run_sweep(left_turn_cfg, lt_model, specs, trials=TRIALS, seed=3, out_dir=part, chunk=3, resume=True)
-    strip = lambda rows: [{k: v for k, v in r.items() if k != "planning_time_ms"} for r in rows]
-    assert strip(resumed["rows"]) == strip(results["rows"])
+    strip = lambda res: [{k: v for k, v in r.to_json().items() if k != "planning_time_ms"} for r in res.rows]
+    assert strip(resumed) == strip(results)
     with pytest.raises(FileExistsError):
         run_sweep(left_turn_cfg, lt_model, specs, trials=TRIALS, seed=3, out_dir=part, chunk=3)
 
@@ -71,7 +77,7 @@ def test_acceleration_based_waits_for_a_forward_agent_and_turns_for_a_braking_on
     loop = ClosedLoop(left_turn_cfg, lt_model, PlannerSpec("acceleration_based"))
     sc = loop.sc
     keys = trial_keys(0, 0, 2)
-    states = loop._reset(keys)
+    states = loop.kernels.reset(keys)
     forced = jax.vmap(lambda k, m: sc.reset(k, maneuver=m))(keys, jnp.array([[0], [1]], jnp.int32))
     # No hesitation for the forward driver, early braking for the slow one.
     style = forced.style._replace(hesitate=forced.style.hesitate.at[:, 1].set(0.0),
@@ -84,7 +90,7 @@ def test_acceleration_based_waits_for_a_forward_agent_and_turns_for_a_braking_on
         for i in range(2):
             if first_turn[i] is None and int(actions[i]) == 1:
                 first_turn[i] = k
-        states = loop._step(states, actions)
+        states = loop.kernels.step(states, actions)
     agent_y = np.asarray(jax.vmap(sc.positions)(states))[:, 1, 1]
     assert first_turn[1] is not None and first_turn[1] < 10  # braking detected within 2 s
     assert first_turn[0] is not None  # the forward agent was let pass first...

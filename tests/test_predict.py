@@ -10,7 +10,7 @@ from jaxrisk.intent import predict as pr
 from jaxrisk.intent import tubes
 from jaxrisk.intent.likelihood import likelihood_tables
 
-from .test_filter import clean_library
+from .conftest import clean_library
 
 W = 4
 H = 10

@@ -14,13 +14,15 @@ from scipy.special import logsumexp as np_logsumexp
 from scipy.stats import multivariate_normal
 
 from jaxrisk.data import gps_lane_changes as gl
-from jaxrisk.data import real_eval
+from jaxrisk.experiments import real_eval
 from jaxrisk.intent import filter as flt
 from jaxrisk.intent import likelihood as lk
+from jaxrisk.intent import metrics as mt
 from jaxrisk.intent import refine as rf
+from jaxrisk.intent import windows as wn
 from jaxrisk.intent import tubes
 
-from .test_filter import clean_library
+from .conftest import clean_library
 from .test_predict import brute_rollout
 
 W, H = 4, 3
@@ -57,7 +59,7 @@ def demos_from(lib, per_maneuver=4, seed=0, noise=0.1):
 
 @pytest.fixture(scope="module")
 def windows(lib):
-    return rf.make_windows(demos_from(lib), W, H, stride=2)
+    return wn.make_windows(demos_from(lib), W, H, stride=2)
 
 
 # --- windows -------------------------------------------------------------------------------------
@@ -70,7 +72,7 @@ def test_make_windows_shapes_and_masks():
     pos[1, :4] = np.stack([100 + t[:4], -t[:4]], -1)
     pos[1, 4:] = pos[1, 3]                                        # padding after length 4
     demos = SimpleNamespace(positions=pos, lengths=np.array([7, 4]), maneuver=np.array([1, 0]))
-    w = rf.make_windows(demos, window=3, horizon=2, stride=2)
+    w = wn.make_windows(demos, window=3, horizon=2, stride=2)
     # demo 0: newest index 2, 4, 6; demo 1 (length 4): 2 only.
     assert w.obs.shape == (4, 3, 2) and w.future.shape == (4, 2, 2)
     np.testing.assert_array_equal(w.demo, [0, 0, 0, 1])
@@ -88,27 +90,27 @@ def test_make_windows_shapes_and_masks():
 def test_make_windows_rejects_bad_input():
     pos = np.zeros((1, 5, 2), np.float32)
     with pytest.raises(ValueError, match="unlabelled"):
-        rf.make_windows(SimpleNamespace(positions=pos, lengths=np.array([5]),
+        wn.make_windows(SimpleNamespace(positions=pos, lengths=np.array([5]),
                                         maneuver=np.array([-1])), 3, 2)
     bad = pos.copy()
     bad[0, 2, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
-        rf.make_windows(SimpleNamespace(positions=bad, lengths=np.array([5]),
+        wn.make_windows(SimpleNamespace(positions=bad, lengths=np.array([5]),
                                         maneuver=np.array([0])), 3, 2)
     with pytest.raises(ValueError, match="no demonstration"):
-        rf.make_windows(SimpleNamespace(positions=pos, lengths=np.array([2]),
+        wn.make_windows(SimpleNamespace(positions=pos, lengths=np.array([2]),
                                         maneuver=np.array([0])), 3, 2)
 
 
 def test_split_groups_keeps_groups_whole():
     groups = np.repeat(np.arange(10), 3)
-    train, val = rf.split_groups(groups, 0.3, seed=1)
+    train, val = wn.split_groups(groups, 0.3, seed=1)
     assert set(groups[train]).isdisjoint(groups[val])
     assert len(set(groups[val])) == 3 and len(train) + len(val) == len(groups)
-    np.testing.assert_array_equal(val, rf.split_groups(groups, 0.3, seed=1)[1])
+    np.testing.assert_array_equal(val, wn.split_groups(groups, 0.3, seed=1)[1])
     for bad in (0.0, 1.0, 2.0, float("nan")):  # used to be clipped silently to 1 or N - 1 groups
         with pytest.raises(ValueError, match="val_fraction"):
-            rf.split_groups(groups, bad, seed=1)
+            wn.split_groups(groups, bad, seed=1)
 
 
 # --- parametrisation -----------------------------------------------------------------------------
@@ -194,7 +196,7 @@ def test_objective_matches_reference(lib, windows):
     np.testing.assert_allclose(float(got), want, rtol=TOL_VALUE, atol=TOL_VALUE)
 
 
-@pytest.mark.parametrize("scheme", rf.SCHEMES)
+@pytest.mark.parametrize("scheme", flt.WINDOW_SCHEMES)
 def test_gradient_matches_finite_differences(lib, windows, scheme):
     with jax.enable_x64(True):
         lib64 = lib.replace(mean=jnp.asarray(lib.mean, jnp.float64),
@@ -301,9 +303,9 @@ def test_refine_rejects_inconsistent_settings(lib, windows):
 
 def test_window_outcomes_and_summary(lib, windows):
     model = flt.make_intent_model(lib, W, SUCCESSORS)
-    out = rf.window_outcomes(model, windows, max_branches=8)
-    rf.check_finite_outcomes(out, "test")
-    s = rf.summarize_outcomes(out, windows)
+    out = mt.window_outcomes(model, windows, max_branches=8)
+    mt.check_finite_outcomes(out, "test")
+    s = mt.summarize_outcomes(out, windows)
     probs = np.exp(np.asarray(out.log_probs, np.float64))
     np.testing.assert_allclose(probs.sum(1), 1.0, atol=1e-5)
     onehot = np.eye(3)[windows.label]
@@ -340,7 +342,7 @@ def test_real_data_smoke():
     pick = np.concatenate([np.flatnonzero(got.demos.maneuver == m)[:3] for m in range(3)])
     demos = got.demos.subset(pick)
     lib = tubes.build_library_from(demos, cov_floor=real_eval.COV_FLOOR)
-    win = rf.make_windows(demos, real_eval.WINDOW, real_eval.HORIZON, 1)
+    win = wn.make_windows(demos, real_eval.WINDOW, real_eval.HORIZON, 1)
     assert win.obs.shape[1:] == (real_eval.WINDOW, 2)
     successor = flt.make_transitions(lib, list(real_eval.SUCCESSORS)).successor
     value, grads = jax.jit(jax.value_and_grad(

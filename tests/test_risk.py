@@ -330,7 +330,7 @@ def random_prediction(seed, n=N_AGENTS, s=N_BRANCHES, h=H_PRED, num_maneuvers=M)
 
 def build(ego, pred, mask, draws, radius=RADIUS):
     return risk_tables(
-        jnp.asarray(ego), pred, jnp.asarray(mask), draws, radius, num_maneuvers=M, steps_per_decision=C_STEPS, horizon=H
+        jnp.asarray(ego), pred, jnp.asarray(mask), draws, radius, num_maneuvers=M, decision_clocks=C_STEPS, horizon=H
     )
 
 
@@ -493,7 +493,7 @@ def test_tables_deterministic_and_batched_vmap_matches_loop():
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *preds)
     vmapped = jax.vmap(lambda p: build(ego, p, mask, draws))(stacked)
     egos, masks = jnp.broadcast_to(ego, (3,) + ego.shape), jnp.broadcast_to(mask, (3, N_AGENTS))
-    static = dict(num_maneuvers=M, steps_per_decision=C_STEPS, horizon=H)
+    static = dict(num_maneuvers=M, decision_clocks=C_STEPS, horizon=H)
     mapped = risk_tables_batched(egos, stacked, masks, draws, RADIUS, batch_size=2, **static)
     for batched in (vmapped, mapped):
         for i, table in enumerate(single):

@@ -9,7 +9,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from jaxrisk.planner.exact import solve_exact
-from jaxrisk.planner.search import ExplicitProblem, evaluate_policy, rao_star, solve
+from jaxrisk.planner.problem import ExplicitProblem, evaluate_policy
+from jaxrisk.planner.rao_star import rao_star
+from jaxrisk.planner.registry import solve
 
 COST_TOL = 1e-9
 RISK_TOL = 1e-9

@@ -7,7 +7,6 @@ of ``risk.tables`` computed from it in float64; the references below use the bra
 directly (joint enumeration over the agents' branches), never the tables' layout.
 """
 
-import argparse
 import itertools
 import math
 
@@ -18,15 +17,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxrisk.intent.filter import uniform_log_prior
-from jaxrisk.intent.from_config import fit_library, horizon_steps, intent_model
+from jaxrisk.intent.from_config import fit_library, horizon_periods, intent_model
 from jaxrisk.intent.predict import recognize
-from jaxrisk.planner.profile import add_profile_command, plot_profile, profile_config, uniform_maneuvers
-from jaxrisk.planner.search import evaluate_policy, rao_star, solve
+from jaxrisk.cli import build_parser
+from jaxrisk.experiments.figures import plot_profile
+from jaxrisk.experiments.profile import profile_config
+from jaxrisk.planner.problem import evaluate_policy
+from jaxrisk.planner.rao_star import rao_star
+from jaxrisk.planner.registry import solve
 from jaxrisk.planner.vehicle import (PlanningTables, VehicleProblem, make_planning_tables, solve_gc_paused,
                                      vehicle_problem)
 from jaxrisk.risk.montecarlo import agent_branch_draws
 from jaxrisk.risk.tables import RiskTable
-from jaxrisk.world.demos import generate_demonstrations
 from jaxrisk.world.scenario import Scenario
 
 PROB_TOL = 1e-12   # float64 sums and products of O(10) probabilities
@@ -311,13 +313,13 @@ def test_invalid_tables_are_rejected():
 
 
 @pytest.fixture(scope="module")
-def left_turn_planner(left_turn_cfg):
+def left_turn_planner(left_turn_cfg, lt_demos):
     cfg = left_turn_cfg
-    lib = fit_library(cfg, generate_demonstrations(cfg, seed=5, per_maneuver=20))
+    lib = fit_library(cfg, lt_demos)
     model = intent_model(cfg, lib)
     sc = Scenario(cfg)
     i = cfg.intent
-    predict = jax.jit(jax.vmap(lambda w: recognize(model, uniform_log_prior(lib), w, i.scheme, horizon_steps(cfg),
+    predict = jax.jit(jax.vmap(lambda w: recognize(model, uniform_log_prior(lib), w, i.scheme, horizon_periods(cfg),
                                                    i.epsilon, i.max_branches)[1]))
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
     draws = agent_branch_draws(jax.random.key(cfg.risk.seed), sc.n_agents, i.max_branches, cfg.risk.samples)
@@ -357,21 +359,10 @@ def test_profile_config_extends_agents_and_prediction(lane_change_cfg):
     assert all(0 <= lane < g.num_lanes for lane in g.agent_lanes)
     starts = [r.lo for r in g.agent_start_x_m]
     assert starts[3] > starts[2] and starts[4] > starts[3]
-    assert horizon_steps(cfg) >= 4 * c and cfg.agents.maneuvers == base.agents.maneuvers
+    assert horizon_periods(cfg) >= 4 * c and cfg.agents.maneuvers == base.agents.maneuvers
     assert profile_config(base, 1, 2).intent.horizon_s == base.intent.horizon_s  # already long enough
     state = jax.jit(Scenario(cfg).reset)(jax.random.key(0))
     assert state.mask.tolist() == [True] * 6
-
-
-def test_uniform_maneuvers_keeps_clocks_within_each_maneuver():
-    lib = type("Lib", (), {})()
-    lib.mask = np.array([[True, True, True], [True, True, False]])
-    lib.length = np.array([3, 2])
-    lib.num_maneuvers = 2
-    post = np.log(np.array([[0.2, 0.6, 0.2], [0.0, 0.0, 0.0]]) + 1e-300).astype(np.float32)
-    post[1] = -np.inf
-    out = np.exp(np.asarray(uniform_maneuvers(post, lib)))
-    np.testing.assert_allclose(out, [[0.1, 0.3, 0.1], [0.25, 0.25, 0.0]], atol=1e-6)
 
 
 def test_plot_and_cli(tmp_path):
@@ -381,8 +372,7 @@ def test_plot_and_cli(tmp_path):
     records.append(dict(records[-1], horizon=3, status="over_budget", reason="test"))
     plot_profile(records, tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 10_000
-    parser = argparse.ArgumentParser()
-    add_profile_command(parser.add_subparsers(dest="command"))
+    parser = build_parser()
     args = parser.parse_args(["profile", "--agents", "1,3", "--horizons", "2", "--repeats", "4", "--out", "x"])
     assert (args.agents, args.horizons, args.repeats, args.out, args.planner) == ((1, 3), (2,), 4, "x", "rao_star")
     with pytest.raises(SystemExit):

@@ -65,16 +65,6 @@ def test_turn_reaches_goal_in_configured_time(left_turn_cfg):
     assert abs(float(state.completion_time) - expected) <= left_turn_cfg.world.control_period_s + 1e-6
 
 
-@pytest.fixture(scope="module")
-def lt_demos(left_turn_cfg):
-    return generate_demonstrations(left_turn_cfg, seed=5, per_maneuver=20)
-
-
-@pytest.fixture(scope="module")
-def lc_demos(lane_change_cfg):
-    return generate_demonstrations(lane_change_cfg, seed=5, per_maneuver=20)
-
-
 def test_left_turn_demos_do_what_their_names_say(left_turn_cfg, lt_demos):
     dt = lt_demos.control_period
     for traj in lt_demos.of(drivers.FORWARD):

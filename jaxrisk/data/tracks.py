@@ -37,10 +37,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from jaxrisk.world.demos import Demonstrations
+from ..options import TrackFrame, values
+from ..world.demos import Demonstrations
 
 COLUMNS = ("track_id", "t", "x", "y", "label")
-FRAMES = ("world", "road")
+FRAMES = values(TrackFrame)
 
 # A grid point this far (in control periods) past a track's last timestamp still counts,
 # so tracks written at exact multiples of the period survive decimal rounding in the file.

@@ -7,16 +7,7 @@ build the risk tables of the live trials (in pieces, ``TABLE_PIECE``), the host-
 is built, and one jitted call steps the world. Finished trials (goal, near collision, time
 limit) are frozen by the world and cost neither risk-table nor planner time.
 
-Planners (names of the paper's Table 1):
-
-- ``ours``: intent recognition + RAO* under the risk bound; ``ours_exact``: the exact solver.
-- ``conservative``: the same planner and risk model with the agents' maneuver distribution
-  fixed at uniform; the clock within each maneuver is still estimated from the window.
-- ``risky``: the same with the distribution fixed at the most favourable maneuver (left
-  turn: ``slow_down``; lane change: ``keep_lane``).
-- ``acceleration_based`` (left turn): no planner; turn once the agent's measured
-  acceleration falls below ``experiment.acceleration_threshold_mps2`` or once it has passed
-  the conflict point, and keep turning after that.
+Planners: :mod:`jaxrisk.experiments.planners` (the Table 1 rows and plug-ins).
 
 Fallback: when the planner finds no policy within the bound, the ego takes
 ``Scenario.fallback_action`` (stop, or finish a turn already begun; keep lane with car
@@ -27,61 +18,33 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import logsumexp
 
 from ..config import ScenarioConfig
-from ..intent.filter import IntentModel, filter_step, maneuver_probabilities, uniform_log_prior
-from ..intent.from_config import horizon_steps
-from ..intent.predict import predict
-from ..planner.search import solve
-from ..planner.vehicle import PlanningTables, VehicleProblem, make_planning_tables, problem_args
+from ..intent.filter import IntentModel, uniform_log_prior
+from ..intent.perception import RecognizerSettings, perceive
+from ..planner.vehicle import make_planning_tables, problem_args
 from ..planner.workers import worker_pool
 from ..risk.montecarlo import agent_branch_draws
 from ..world.scenario import Scenario
+from .planners import PlannerSpec, SearchJob, SearchPlanner, solve_piece
 
-PLANNERS = ("ours", "ours_exact", "conservative", "risky", "acceleration_based")
-FAVOURABLE = {"left_turn": "slow_down", "lane_change": "keep_lane"}
 OUTCOMES = ("success", "near_collision", "timeout")
 
 TABLE_PIECE = 32
 """Live trials per risk-table call. XLA runs each call on one core and the search is host-side
 Python, so the work of a step is spread over the cores: worker threads build the tables of later
-pieces while worker processes search the pieces already built (on a 2-core CPU the lane-change
-Table 1 went from 970 s to 464 s). A piece is padded to a power of two, so a sweep compiles at most
+pieces while worker processes search the pieces already built. A piece is padded to a power of two, so a sweep compiles at most
 log2(TABLE_PIECE) + 1 table shapes. The numbers do not depend on the split (tested)."""
 TABLE_WORKERS = 2
 SEARCH_WORKERS = 2
 """Processes that run the host-side search (``planner.workers``; 0: in the calling process)."""
-
-
-class SearchJob(NamedTuple):
-    """What a search worker needs besides the tables: ``VehicleProblem`` keyword arguments,
-    the risk bound, the solver's name and its options."""
-
-    problem_args: dict
-    risk_bound: float
-    solver: str
-    options: dict
-
-
-def solve_piece(tables: PlanningTables, count: int, job: SearchJob) -> list[tuple]:
-    """Search rows 0..count-1 of a piece's host-side tables; per row (feasible, action,
-    exec_risk, wall_ms, nodes_expanded, pruned_mass). Module-level, so worker processes can
-    run it."""
-    out = []
-    for r in range(count):
-        problem = VehicleProblem(jax.tree.map(lambda x: x[r], tables), **job.problem_args)
-        res = solve(problem, job.risk_bound, job.solver, **job.options)
-        out.append((res.feasible and res.action is not None, res.action, res.exec_risk,
-                    res.wall_time_s * 1e3, res.nodes_expanded, problem.pruned_mass))
-    return out
 
 
 def _run_now(fn, *args) -> Future:
@@ -101,26 +64,6 @@ def table_pieces(live_rows: np.ndarray, piece: int | None = None):
         size = 1 << int(np.ceil(np.log2(len(rows))))
         out.append((rows, np.concatenate([rows, np.full(size - len(rows), rows[0])])))
     return out
-
-
-@dataclass(frozen=True)
-class PlannerSpec:
-    """A planner of Table 1 and its risk bound (None for ``acceleration_based``)."""
-
-    name: str
-    risk_bound: float | None = None
-
-    def __post_init__(self):
-        if self.name not in PLANNERS:
-            raise ValueError(f"unknown planner {self.name!r}; expected one of {PLANNERS}")
-        if self.name == "acceleration_based":
-            object.__setattr__(self, "risk_bound", None)
-        elif self.risk_bound is None or not 0.0 <= self.risk_bound <= 1.0:
-            raise ValueError(f"planner {self.name!r} needs a risk bound in [0, 1], got {self.risk_bound}")
-
-    @property
-    def label(self) -> str:
-        return self.name if self.risk_bound is None else f"{self.name} (Delta={self.risk_bound:g})"
 
 
 class TrialLog:
@@ -163,32 +106,27 @@ class TrialLog:
         return self
 
 
-def fixed_maneuver_posterior(log_post, mask, target):
-    """Replace the maneuver marginal of log_post (M, L) by ``target`` (M,), keeping each
-    maneuver's clock distribution; a maneuver with no finite state gets uniform clocks."""
-    row = logsumexp(log_post, axis=1, keepdims=True)
-    uniform = jnp.where(mask, -jnp.log(jnp.sum(mask, axis=1, keepdims=True)), -jnp.inf)
-    cond = jnp.where(jnp.isfinite(row), log_post - row, uniform)
-    return cond + jnp.log(target)[:, None]
+class Kernels(NamedTuple):
+    """The jitted, batched kernels of a scenario (B trials): perceive (filter + predict every
+    agent), tables (risk tables of chosen rows), step, reset, positions, fallback (actions)."""
+
+    perceive: Callable
+    tables: Callable
+    step: Callable
+    reset: Callable
+    positions: Callable
+    fallback: Callable
 
 
 @functools.lru_cache(maxsize=4)
-def _compiled(cfg: ScenarioConfig):
-    """The jitted kernels of a scenario, shared by every planner spec (one compilation per
-    config and model shape rather than per sweep row): perceive, tables, step, reset,
-    positions, fallback."""
+def _compiled(cfg: ScenarioConfig) -> Kernels:
+    """The kernels of a scenario, shared by every planner spec (one compilation per config and
+    model shape rather than per sweep row)."""
     sc = Scenario(cfg)
-    intent = cfg.intent
-    h = horizon_steps(cfg)
+    settings = RecognizerSettings.from_config(cfg)
 
-    def one_agent(model, log_prior, window, fixed, target):
-        fr = filter_step(model, log_prior, window, intent.scheme)
-        used = jnp.where(fixed, fixed_maneuver_posterior(fr.log_post, model.lib.mask, target), fr.log_post)
-        pred = predict(model, used, window, h, intent.epsilon, intent.max_branches)
-        return fr.log_post, pred, maneuver_probabilities(used), fr.fallback
-
-    def perceive(model, states, log_prior, fixed, target):
-        agent = lambda p, w: one_agent(model, p, w, fixed, target)
+    def perceive_all(model, states, log_prior, fixed, target):
+        agent = lambda p, w: perceive(model, settings, p, w, fixed, target)
         return jax.vmap(jax.vmap(agent))(log_prior, states.history[:, 1:])
 
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
@@ -197,8 +135,8 @@ def _compiled(cfg: ScenarioConfig):
         picked = jax.tree.map(lambda x: x[rows], (states, preds))
         return jax.lax.map(lambda x: build(x[0], x[1], draws), picked)
 
-    return (jax.jit(perceive), jax.jit(tables), jax.jit(jax.vmap(sc.step)), jax.jit(jax.vmap(sc.reset)),
-            jax.jit(jax.vmap(sc.positions)), jax.jit(jax.vmap(sc.fallback_action)))
+    return Kernels(jax.jit(perceive_all), jax.jit(tables), jax.jit(jax.vmap(sc.step)), jax.jit(jax.vmap(sc.reset)),
+                   jax.jit(jax.vmap(sc.positions)), jax.jit(jax.vmap(sc.fallback_action)))
 
 
 class ClosedLoop:
@@ -214,15 +152,14 @@ class ClosedLoop:
         self.H, self.c = p.horizon, p.decision_clocks
         if spec.name == "acceleration_based" and cfg.kind != "left_turn":
             raise ValueError("acceleration_based is defined for the left turn only")
-        if spec.name == "conservative":
-            target = jnp.full((self.M,), 1.0 / self.M)
-        elif spec.name == "risky":
-            target = jnp.zeros((self.M,)).at[sc.maneuvers.index(FAVOURABLE[cfg.kind])].set(1.0)
-        else:
-            target = None
-        self.fixed = jnp.bool_(target is not None)
-        self.target = jnp.full((self.M,), 1.0 / self.M) if target is None else target
-        self._perceive, self._tables, self._step, self._reset, self._positions, self._fallback = _compiled(cfg)
+        self.planner = spec.planner()
+        belief = None if self.planner is None else self.planner.belief(cfg.kind, sc.maneuvers)
+        if belief is not None and (len(belief) != self.M or abs(sum(belief) - 1.0) > 1e-6 or min(belief) < 0):
+            raise ValueError(f"planner {spec.name!r}: belief {list(belief)} is not a distribution over "
+                             f"{self.M} maneuvers")
+        self.fixed = jnp.bool_(belief is not None)
+        self.target = jnp.full((self.M,), 1.0 / self.M) if belief is None else jnp.asarray(belief, jnp.float32)
+        self.kernels = _compiled(cfg)
         self.draws = agent_branch_draws(jax.random.PRNGKey(cfg.risk.seed), self.n, cfg.intent.max_branches,
                                         cfg.risk.samples)
         self._accel_rule = jax.jit(self._acceleration_rule)
@@ -242,7 +179,7 @@ class ClosedLoop:
 
     # ---------------------------------------------------------------- run
     def search_job(self) -> SearchJob:
-        solver = "exact" if self.spec.name == "ours_exact" else "rao_star"
+        solver = self.planner.solver if isinstance(self.planner, SearchPlanner) else self.cfg.planner.solver
         opts = {"max_expansions": self.cfg.planner.max_expansions} if solver == "rao_star" else {}
         return SearchJob(problem_args(self.cfg, self.sc), self.spec.risk_bound, solver, opts)
 
@@ -252,15 +189,18 @@ class ClosedLoop:
         sc = self.sc
         t_max = sc.max_steps
         log = TrialLog(b, t_max, self.n, self.M, sc.num_vehicles)
-        states = self._reset(keys)
-        log.positions[:, 0] = np.asarray(self._positions(states))
+        states = self.kernels.reset(keys)
+        log.positions[:, 0] = np.asarray(self.kernels.positions(states))
         log_prior = jnp.broadcast_to(self.uniform_prior, (b, self.n) + self.uniform_prior.shape)
         committed = jnp.zeros((b,), bool)
-        planner = self.spec.name != "acceleration_based"
+        planner = self.planner is not None
         job = self.search_job() if planner else None
-        search = worker_pool(self.search_workers).submit if planner and self.search_workers > 0 else _run_now
+        builtin = isinstance(self.planner, SearchPlanner)
+        # A plug-in plans in this process: its class need not be importable by a worker.
+        search = worker_pool(self.search_workers).submit if builtin and self.search_workers > 0 else _run_now
+        plan = solve_piece if builtin else getattr(self.planner, "plan", None)
         k = 0
-        fetch = lambda st, pr, rows: jax.device_get(self._tables(st, pr, jnp.asarray(rows), self.draws))
+        fetch = lambda st, pr, rows: jax.device_get(self.kernels.tables(st, pr, jnp.asarray(rows), self.draws))
         with ThreadPoolExecutor(max_workers=TABLE_WORKERS) as threads:
             for k in range(t_max):
                 live = ~np.asarray(states.done)
@@ -268,8 +208,8 @@ class ClosedLoop:
                     break
                 live_idx = np.flatnonzero(live)
                 t0 = time.perf_counter()
-                log_prior, preds, probs, _ = self._perceive(self.model, states, log_prior, self.fixed, self.target)
-                actions = np.array(self._fallback(states), np.int32)
+                log_prior, preds, probs, _ = self.kernels.perceive(self.model, states, log_prior, self.fixed, self.target)
+                actions = np.array(self.kernels.fallback(states), np.int32)
                 pieces = []
                 if planner:
                     pieces = [(rows, threads.submit(fetch, states, preds, padded))
@@ -284,7 +224,7 @@ class ClosedLoop:
                     t0 = time.perf_counter()
                     tables = built.result()
                     log.jax_ms[k] += (time.perf_counter() - t0) * 1e3
-                    searches.append((rows, search(solve_piece, tables, len(rows), job)))
+                    searches.append((rows, search(plan, tables, len(rows), job)))
                 for rows, found in searches:
                     for i, (ok, action, er, ms, nodes, pruned) in zip(rows, found.result()):
                         log.search_ms[i, k], log.nodes_expanded[i, k], log.pruned_mass[i, k] = ms, nodes, pruned
@@ -293,8 +233,8 @@ class ClosedLoop:
                 if not planner:
                     log.feasible[live_idx, k] = True
                 log.action[live_idx, k] = actions[live_idx]
-                states = self._step(states, jnp.asarray(actions))
-                log.positions[:, k + 1] = np.asarray(self._positions(states))
+                states = self.kernels.step(states, jnp.asarray(actions))
+                log.positions[:, k + 1] = np.asarray(self.kernels.positions(states))
                 if progress is not None:
                     progress(1)
         return log.finish(states, k + 1)

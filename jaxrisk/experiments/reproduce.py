@@ -3,7 +3,8 @@
 Steps, each written as soon as it is done (a rerun with the same ``--out`` resumes the
 closed-loop sweeps chunk by chunk instead of starting over):
 
-1. demonstrations and scenario figures (``figures/scenario_*.png``);
+1. demonstrations and scenario figures (``FIGURES/scenario_*.png``, ``FIGURES`` = ``--figures``,
+   default ``figures/``);
 2. intent evaluation, ``OUT/<scenario>/intent.json``;
 3. Table 1: ``OUT/<scenario>/results.json`` and ``trials.csv`` for the paper's rows, and one
    trial figure per scenario (``figures/trial_*.png``);
@@ -23,12 +24,17 @@ import time
 from pathlib import Path
 
 from ..config import load_config
+from ..intent.from_config import fit_library, intent_model
 from ..world.demos import generate_demonstrations, save_demonstrations
-from ..world.plot import plot_scenario
+from .figures import PAPER_FIG5, plot_scenario, plot_trial
+from .intent_eval import evaluate, summary_line
+from .planners import PlannerSpec
+from .profile import run_profile
+from .refine_report import run_refine_report
+from .sweep import load_row, run_risk_sweep, run_sweep
 
-ROOT = Path(__file__).resolve().parents[2]
-CONFIGS = {"left_turn": ROOT / "configs" / "left_turn.toml", "lane_change": ROOT / "configs" / "lane_change.toml"}
-FIGURES = ROOT / "figures"
+CONFIGS = ("left_turn", "lane_change")
+"""The shipped configs the reproduction runs (``jaxrisk.config.load_config`` takes names)."""
 # Table 1 of the paper: (planner, risk bound) -> (success %, completion time s).
 PAPER_TABLE1 = {
     "left_turn": {("conservative", 0.001): (100.0, 9.60), ("risky", 0.001): (56.8, 4.80),
@@ -42,8 +48,6 @@ PROFILE = dict(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats=5, budget_
 
 
 def _table1_specs(name: str):
-    from .loop import PlannerSpec
-
     return [PlannerSpec(p, b) for p, b in PAPER_TABLE1[name]]
 
 
@@ -52,25 +56,19 @@ def _step(title: str):
     return time.perf_counter()
 
 
-def reproduce(out: Path, trials: int | None = None, quick: bool = False) -> dict:
+def reproduce(out: Path, trials: int | None = None, quick: bool = False,
+              figures: Path = Path("figures")) -> dict:
     """Run every step (module docstring); returns the timings (s) per step."""
-    from ..intent.evaluate import evaluate, summary_line
-    from ..intent.from_config import fit_library, intent_model
-    from ..intent.refine import run_refine_report
-    from ..planner.profile import run_profile
-    from .figures import PAPER_FIG5, plot_trial
-    from .sweep import load_row, row_name, run_risk_sweep, run_sweep
-
-    out = Path(out)
+    out, figures_dir = Path(out), Path(figures)
     out.mkdir(parents=True, exist_ok=True)
-    FIGURES.mkdir(exist_ok=True)
+    figures_dir.mkdir(parents=True, exist_ok=True)
     timings = {}
-    for name, path in CONFIGS.items():
+    for name in CONFIGS:
         t0 = _step(f"{name}: demonstrations, tubes, intent evaluation")
-        cfg = load_config(path)
+        cfg = load_config(name)
         demos = generate_demonstrations(cfg, cfg.experiment.demo_seed, cfg.experiment.demos_per_maneuver)
         save_demonstrations(out / f"demos_{name}.npz", demos)
-        plot_scenario(cfg, demos, FIGURES / f"scenario_{name}.png")
+        plot_scenario(cfg, demos, figures_dir / f"scenario_{name}.png")
         (out / name).mkdir(exist_ok=True)
         lib = fit_library(cfg, demos)
         intent = evaluate(cfg, lib=lib)
@@ -84,26 +82,26 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False) -> dict
         specs = _table1_specs(name)
         run_sweep(cfg, model, specs, trials=n, seed=cfg.experiment.seed, out_dir=out / name, resume=True)
         ours = next(s for s in specs if s.name == "ours")
-        data = load_row(out / name / "chunks" / row_name(ours))
-        plot_trial(cfg, data, 0, ours.label, FIGURES / f"trial_{name}.png")
+        data = load_row(out / name / "chunks" / ours.row)
+        plot_trial(cfg, data, 0, ours.label, figures_dir / f"trial_{name}.png")
         timings[f"{name}_table1"] = time.perf_counter() - t0
 
         if name == "left_turn":
             t0 = _step("left_turn: risk-bound sweep (Fig. 5)")
             run_risk_sweep(cfg, model, PAPER_FIG5["risk_bound"], trials=n, seed=cfg.experiment.seed,
                            out_dir=out / "risk_sweep", resume=True)
-            shutil.copyfile(out / "risk_sweep" / "risk_sweep.png", FIGURES / "risk_sweep.png")
+            shutil.copyfile(out / "risk_sweep" / "risk_sweep.png", figures_dir / "risk_sweep.png")
             timings["risk_sweep"] = time.perf_counter() - t0
 
     t0 = _step("planning-time profile (Fig. 7)")
     grid = dict(PROFILE, agents=(1, 2, 3), horizons=(1, 2), repeats=2) if quick else PROFILE
     run_profile(grid["agents"], grid["horizons"], grid["repeats"], grid["budget_s"], out / "profile",
-                config=CONFIGS["lane_change"])
-    shutil.copyfile(out / "profile" / "planning_time.png", FIGURES / "planning_time.png")
+                config="lane_change")
+    shutil.copyfile(out / "profile" / "planning_time.png", figures_dir / "planning_time.png")
     timings["profile"] = time.perf_counter() - t0
 
     t0 = _step("tube refinement and real lane changes")
-    run_refine_report(out / "refine", FIGURES, quick=quick, demos_dir=out)
+    run_refine_report(out / "refine", figures_dir, quick=quick, demos_dir=out)
     timings["refine"] = time.perf_counter() - t0
 
     timings["total"] = sum(timings.values())
@@ -139,8 +137,6 @@ def _table1(out: Path, name: str) -> list[str]:
 
 
 def render_report(out: Path, timings: dict) -> str:
-    from .figures import PAPER_FIG5
-
     lines = ["# jaxrisk reproduction report", "",
              "Generated by `jaxrisk reproduce`; every number below is read from the JSON files next to this "
              "report. Intervals: Clopper-Pearson 95 % for rates, normal 95 % for mean completion times "

@@ -31,7 +31,12 @@ from tqdm import tqdm
 
 from ..config import ScenarioConfig
 from ..intent.filter import IntentModel
-from .loop import OUTCOMES, ClosedLoop, PlannerSpec, TrialLog
+from ..intent.perception import horizon_periods
+from .figures import PAPER_FIG5, plot_risk_sweep
+from .loop import OUTCOMES, ClosedLoop, TrialLog
+from .planners import PlannerSpec
+from .results import (Calibration, ClaimedRisk, PlanningTime, RiskSweepResult, RowSummary, SampleStats,
+                      SweepResult, TrialRecords, to_jsonable)
 
 DEFAULT_CHUNK = 250
 PER_TRIAL_KEYS = ("outcome", "completion_time_s", "fallback_steps", "steps", "min_distance_m", "agent_maneuver",
@@ -52,10 +57,6 @@ def versions() -> dict:
             "cpu_count": __import__("os").cpu_count()}
 
 
-def row_name(spec: PlannerSpec) -> str:
-    return spec.name if spec.risk_bound is None else f"{spec.name}_delta{spec.risk_bound:g}"
-
-
 def trial_keys(seed: int, start: int, count: int):
     base = jax.random.PRNGKey(seed)
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(start, start + count))
@@ -74,7 +75,7 @@ def save_chunk(path: Path, log: TrialLog, first_trial: int) -> None:
     tmp.replace(path)
 
 
-def load_row(row_dir: Path) -> dict:
+def load_row(row_dir: Path) -> TrialRecords:
     parts = [dict(np.load(p)) for p in sorted(row_dir.glob("chunk_*.npz"))]
     width = max(p["action"].shape[1] for p in parts)
 
@@ -92,7 +93,7 @@ def load_row(row_dir: Path) -> dict:
         target = width + 1 if key == "positions" else width
         out[key] = np.concatenate([pad(p[key], target) if key in PER_STEP_KEYS + ("jax_share_ms",) else p[key]
                                    for p in parts])
-    return out
+    return TrialRecords(**out)
 
 
 def clopper_pearson(k: int, n: int) -> list[float]:
@@ -100,14 +101,14 @@ def clopper_pearson(k: int, n: int) -> list[float]:
     return [float(ci.low), float(ci.high)]
 
 
-def _stats(x) -> dict:
+def _stats(x) -> SampleStats:
     x = np.asarray(x, np.float64)
     x = x[np.isfinite(x)]
     if x.size == 0:
-        return {"mean": None, "std": None, "median": None, "ci95": None, "count": 0}
+        return SampleStats(None, None, None, None, 0)
     half = float(stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else math.inf
-    return {"mean": float(x.mean()), "std": float(x.std(ddof=1)) if x.size > 1 else 0.0, "median": float(np.median(x)),
-            "ci95": [float(x.mean() - half), float(x.mean() + half)], "count": int(x.size)}
+    return SampleStats(float(x.mean()), float(x.std(ddof=1)) if x.size > 1 else 0.0, float(np.median(x)),
+                       [float(x.mean() - half), float(x.mean() + half)], int(x.size))
 
 
 def chained_claim(exec_risk: np.ndarray, period: int) -> np.ndarray:
@@ -118,42 +119,43 @@ def chained_claim(exec_risk: np.ndarray, period: int) -> np.ndarray:
     return 1.0 - np.prod(1.0 - er, axis=1)
 
 
-def summarise(spec: PlannerSpec, data: dict, horizon_steps: int) -> dict:
-    n = int(data["outcome"].shape[0])
-    counts = {name: int((data["outcome"] == i).sum()) for i, name in enumerate(OUTCOMES)}
-    live = data["action"] >= 0
-    planning = np.where(live, np.nan_to_num(data["search_ms"], nan=0.0) + np.nan_to_num(data["jax_share_ms"]), np.nan)
-    er = np.where(live, data["exec_risk"], np.nan)
-    claim = chained_claim(er, horizon_steps)
-    return {
-        "planner": spec.name, "risk_bound": spec.risk_bound, "label": spec.label, "trials": n,
-        "success_rate": counts["success"] / n, "success_ci95": clopper_pearson(counts["success"], n),
-        "collision_rate": counts["near_collision"] / n, "collision_ci95": clopper_pearson(counts["near_collision"], n),
-        "timeout_rate": counts["timeout"] / n,
-        "fallback_steps": int(data["fallback_steps"].sum()),
-        "trials_with_fallback": int((data["fallback_steps"] > 0).sum()),
-        "completion_time_s": _stats(data["completion_time_s"][data["outcome"] == 0]),
-        "planning_time_ms": {"median": float(np.nanmedian(planning)), "p95": float(np.nanpercentile(planning, 95)),
-                             "search_median": float(np.nanmedian(np.where(live, data["search_ms"], np.nan)))
-                             if spec.risk_bound is not None else 0.0},
-        "claimed_exec_risk": {
-            "first_step_mean": float(np.nanmean(er[:, 0])) if spec.risk_bound is not None else None,
-            "all_steps_mean": float(np.nanmean(er)) if spec.risk_bound is not None else None,
-            "chained_trial_mean": float(claim.mean()) if spec.risk_bound is not None else None,
-        },
-        "max_pruned_mass": float(np.nanmax(np.where(live, data["pruned_mass"], 0.0))),
-        "min_distance_m_median": float(np.median(data["min_distance_m"])),
-    }
+def summarise(spec: PlannerSpec, data: TrialRecords, horizon_periods: int) -> RowSummary:
+    n = data.trials
+    counts = {name: int((data.outcome == i).sum()) for i, name in enumerate(OUTCOMES)}
+    live = data.action >= 0
+    planning = np.where(live, np.nan_to_num(data.search_ms, nan=0.0) + np.nan_to_num(data.jax_share_ms), np.nan)
+    er = np.where(live, data.exec_risk, np.nan)
+    claim = chained_claim(er, horizon_periods)
+    bounded = spec.risk_bound is not None
+    return RowSummary(
+        planner=spec.name, risk_bound=spec.risk_bound, label=spec.label, trials=n,
+        success_rate=counts["success"] / n, success_ci95=clopper_pearson(counts["success"], n),
+        collision_rate=counts["near_collision"] / n, collision_ci95=clopper_pearson(counts["near_collision"], n),
+        timeout_rate=counts["timeout"] / n,
+        fallback_steps=int(data.fallback_steps.sum()),
+        trials_with_fallback=int((data.fallback_steps > 0).sum()),
+        completion_time_s=_stats(data.completion_time_s[data.outcome == 0]),
+        planning_time_ms=PlanningTime(
+            median=float(np.nanmedian(planning)), p95=float(np.nanpercentile(planning, 95)),
+            search_median=float(np.nanmedian(np.where(live, data.search_ms, np.nan))) if bounded else 0.0),
+        claimed_exec_risk=ClaimedRisk(
+            first_step_mean=float(np.nanmean(er[:, 0])) if bounded else None,
+            all_steps_mean=float(np.nanmean(er)) if bounded else None,
+            chained_trial_mean=float(claim.mean()) if bounded else None),
+        max_pruned_mass=float(np.nanmax(np.where(live, data.pruned_mass, 0.0))),
+        min_distance_m_median=float(np.median(data.min_distance_m)),
+    )
 
 
 def run_sweep(cfg: ScenarioConfig, model: IntentModel, specs: list[PlannerSpec], *, trials: int, seed: int,
-              out_dir: Path, chunk: int = DEFAULT_CHUNK, resume: bool = False, extra: dict | None = None) -> dict:
-    """Run every row, chunk by chunk, then write results.json and trials.csv; returns results."""
+              out_dir: Path, chunk: int = DEFAULT_CHUNK, resume: bool = False, extra: dict | None = None
+              ) -> SweepResult:
+    """Run every row, chunk by chunk, then write results.json and trials.csv."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     chunk = min(chunk, trials)
     manifest = {"scenario": cfg.name, "trials": trials, "seed": seed, "chunk": chunk,
-                "rows": [row_name(s) for s in specs], "config": cfg.to_dict()}
+                "rows": [s.row for s in specs], "config": cfg.to_dict()}
     man_path = out_dir / "sweep.json"
     if man_path.exists() and resume:
         old = json.loads(man_path.read_text())
@@ -169,7 +171,7 @@ def run_sweep(cfg: ScenarioConfig, model: IntentModel, specs: list[PlannerSpec],
     for spec in specs:
         loop = None
         for start in starts:
-            path = out_dir / "chunks" / row_name(spec) / f"chunk_{start // chunk:04d}.npz"
+            path = out_dir / "chunks" / spec.row / f"chunk_{start // chunk:04d}.npz"
             count = min(chunk, trials - start)
             if path.exists():
                 bar.update(count)
@@ -185,32 +187,28 @@ def run_sweep(cfg: ScenarioConfig, model: IntentModel, specs: list[PlannerSpec],
     return write_results(cfg, specs, trials=trials, seed=seed, out_dir=out_dir, wall_time_s=wall, extra=extra)
 
 
-def write_results(cfg, specs, *, trials, seed, out_dir: Path, wall_time_s: float, extra=None) -> dict:
-    from ..intent.from_config import horizon_steps
-
+def write_results(cfg, specs, *, trials, seed, out_dir: Path, wall_time_s: float, extra=None) -> SweepResult:
     rows, csv_rows = [], []
     for spec in specs:
-        data = load_row(out_dir / "chunks" / row_name(spec))
-        rows.append(summarise(spec, data, horizon_steps(cfg)))
-        for i in range(data["outcome"].shape[0]):
-            live = data["action"][i] >= 0
-            er = data["exec_risk"][i][live]
+        data = load_row(out_dir / "chunks" / spec.row)
+        rows.append(summarise(spec, data, horizon_periods(cfg)))
+        for i in range(data.trials):
+            live = data.action[i] >= 0
+            er = data.exec_risk[i][live]
             csv_rows.append({
                 "planner": spec.name, "risk_bound": "" if spec.risk_bound is None else spec.risk_bound, "trial": i,
-                "outcome": OUTCOMES[data["outcome"][i]],
-                "completion_time_s": "" if not np.isfinite(data["completion_time_s"][i]) else
-                f"{data['completion_time_s'][i]:.2f}",
-                "fallback_steps": int(data["fallback_steps"][i]), "steps": int(data["steps"][i]),
-                "min_distance_m": f"{data['min_distance_m'][i]:.3f}",
+                "outcome": OUTCOMES[data.outcome[i]],
+                "completion_time_s": "" if not np.isfinite(data.completion_time_s[i]) else
+                f"{data.completion_time_s[i]:.2f}",
+                "fallback_steps": int(data.fallback_steps[i]), "steps": int(data.steps[i]),
+                "min_distance_m": f"{data.min_distance_m[i]:.3f}",
                 "agent_maneuvers": " ".join(cfg.agents.maneuvers[m] for m, ok in
-                                            zip(data["agent_maneuver"][i], data["agent_mask"][i]) if ok),
+                                            zip(data.agent_maneuver[i], data.agent_mask[i]) if ok),
                 "max_claimed_exec_risk": "" if not np.isfinite(er).any() else f"{np.nanmax(er):.3g}",
             })
-    results = {"scenario": cfg.name, "trials": trials, "seed": seed, "config": cfg.to_dict(), "rows": rows,
-               "wall_time_s": wall_time_s, "versions": versions()}
-    if extra:
-        results.update(extra)
-    (out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    results = SweepResult(scenario=cfg.name, trials=trials, seed=seed, config=to_jsonable(cfg.to_dict()), rows=rows,
+                          wall_time_s=wall_time_s, versions=versions(), extra=dict(extra or {}))
+    (out_dir / "results.json").write_text(json.dumps(results.to_json(), indent=2))
     with (out_dir / "trials.csv").open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(csv_rows[0]))
         writer.writeheader()
@@ -229,7 +227,6 @@ def spec_list(planners: list[str], risk_bounds: list[float]) -> list[PlannerSpec
     return specs
 
 
-
 def monotone_within_intervals(values, intervals, increasing: bool) -> bool:
     """True when no later value is significantly on the wrong side of an earlier one: for
     i < j, the intervals of i and j overlap or j lies on the expected side of i."""
@@ -245,25 +242,24 @@ def monotone_within_intervals(values, intervals, increasing: bool) -> bool:
 
 
 def run_risk_sweep(cfg, model, bounds: list[float], *, trials: int, seed: int, out_dir: Path,
-                   chunk: int = DEFAULT_CHUNK, resume: bool = False) -> dict:
+                   chunk: int = DEFAULT_CHUNK, resume: bool = False) -> RiskSweepResult:
     """Planner ``ours`` at each risk bound (paper Fig. 5): risk_sweep.json and risk_sweep.png."""
-    from .figures import PAPER_FIG5, plot_risk_sweep
-
     specs = [PlannerSpec("ours", b) for b in bounds]
     res = run_sweep(cfg, model, specs, trials=trials, seed=seed, out_dir=out_dir, chunk=chunk, resume=resume)
-    rows = res["rows"]
-    sweep = {"scenario": res["scenario"], "trials": trials, "seed": seed, "rows": rows, "paper_fig5": PAPER_FIG5,
-             "monotone": {
-                 "success_decreasing": monotone_within_intervals([r["success_rate"] for r in rows],
-                                                                 [r["success_ci95"] for r in rows], False),
-                 "completion_time_decreasing": monotone_within_intervals(
-                     [r["completion_time_s"]["mean"] for r in rows], [r["completion_time_s"]["ci95"] for r in rows],
-                     False)},
-             "calibration": [{"risk_bound": r["risk_bound"], "observed_collision_rate": r["collision_rate"],
-                              "observed_ci95": r["collision_ci95"], "claimed": r["claimed_exec_risk"],
-                              "bound_honoured": r["collision_ci95"][0] <= r["risk_bound"]} for r in rows],
-             "wall_time_s": res["wall_time_s"], "versions": res["versions"]}
+    rows = res.rows
+    sweep = RiskSweepResult(
+        scenario=res.scenario, trials=trials, seed=seed, rows=rows, paper_fig5=PAPER_FIG5,
+        monotone={
+            "success_decreasing": monotone_within_intervals([r.success_rate for r in rows],
+                                                            [r.success_ci95 for r in rows], False),
+            "completion_time_decreasing": monotone_within_intervals(
+                [r.completion_time_s.mean for r in rows], [r.completion_time_s.ci95 for r in rows], False)},
+        calibration=[Calibration(risk_bound=r.risk_bound, observed_collision_rate=r.collision_rate,
+                                 observed_ci95=r.collision_ci95, claimed=r.claimed_exec_risk,
+                                 bound_honoured=r.collision_ci95[0] <= r.risk_bound) for r in rows],
+        wall_time_s=res.wall_time_s, versions=res.versions)
     out_dir = Path(out_dir)
-    (out_dir / "risk_sweep.json").write_text(json.dumps(sweep, indent=2))
-    plot_risk_sweep(sweep, out_dir / "risk_sweep.png")
+    payload = sweep.to_json()
+    (out_dir / "risk_sweep.json").write_text(json.dumps(payload, indent=2))
+    plot_risk_sweep(payload, out_dir / "risk_sweep.png")
     return sweep

@@ -40,10 +40,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 
+from ..options import Scheme, values
 from .likelihood import LikelihoodTables, likelihood_tables, window_is_finite, window_loglik
 from .tubes import TubeLibrary, cruise_frame
 
-SCHEMES = ("window", "recursive", "paper")
+SCHEMES = values(Scheme)
 HOLD = -1
 
 
@@ -228,3 +229,26 @@ def filter_step(model: IntentModel, log_prior, window, scheme: str = "window",
 def maneuver_probabilities(log_post) -> jax.Array:
     """Marginal p(M): log_post (..., M, L) -> (..., M) float32."""
     return jnp.exp(logsumexp(log_post, axis=-1))
+
+
+WINDOW_SCHEMES = (Scheme.WINDOW.value, Scheme.RECURSIVE.value)
+"""Schemes that score a window on its own (``window_posterior``); the paper's scheme needs a
+propagated prior."""
+
+
+def window_posterior(model: IntentModel, obs, scheme: str = "window") -> jax.Array:
+    """log p(M, i | window) (M, L) of one window (w, 2), starting from the filter's uniform
+    prior; scheme "window" or "recursive"."""
+    uniform = uniform_log_prior(model.lib)
+    if scheme == "window":
+        return filter_step(model, uniform, obs, "window").log_post
+    if scheme != "recursive":
+        raise ValueError(f"scheme must be one of {WINDOW_SCHEMES}, got {scheme!r}")
+
+    framed = cruise_frame(model.lib, obs)[0]
+
+    def body(log_post, j):
+        pair = jax.lax.dynamic_slice_in_dim(framed, j, 2)
+        return filter_step(model, log_post, pair, "recursive", in_tube_frame=True).log_post, None
+
+    return jax.lax.scan(body, uniform, jnp.arange(obs.shape[0] - 1))[0]

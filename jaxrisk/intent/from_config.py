@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import sys
+
 from ..config import ScenarioConfig
+from ..data.tracks import read_tracks
+from ..world.demos import generate_demonstrations, load_demonstrations
 from .filter import IntentModel, make_intent_model
-from .tubes import TubeLibrary, build_library_from
+from .perception import horizon_periods
+from .tubes import TubeLibrary, build_library_from, load_library
+
+__all__ = ["demos_from_tracks", "fit_library", "horizon_periods", "intent_model", "library_for",
+           "library_from_tracks"]
 
 
 def fit_library(cfg: ScenarioConfig, demos) -> TubeLibrary:
@@ -25,17 +33,9 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary) -> IntentModel:
     return make_intent_model(lib, window=i.window, successors=list(i.successors), switch_prob=i.switch_prob)
 
 
-def horizon_steps(cfg: ScenarioConfig) -> int:
-    """Prediction horizon h in control periods."""
-    return int(round(cfg.intent.horizon_s / cfg.world.control_period_s))
-
-
 def library_for(cfg: ScenarioConfig, pfts: str | None = None, demos: str | None = None) -> TubeLibrary:
     """The tubes a command uses: loaded from ``pfts``, else fitted on ``demos`` (a file), else
     fitted on freshly generated demonstrations (``experiment.demo_seed``)."""
-    from ..world.demos import generate_demonstrations, load_demonstrations
-    from .tubes import load_library
-
     if pfts:
         lib = load_library(pfts)
         if tuple(lib.names) != tuple(cfg.agents.maneuvers):
@@ -50,10 +50,6 @@ def demos_from_tracks(cfg: ScenarioConfig, path, frame: str = "world"):
     """Recorded tracks (CSV ``track_id,t,x,y,label``) as ``Demonstrations`` on the config's
     control period and maneuvers; every skipped track is reported on stderr with its reason
     (:func:`jaxrisk.data.tracks.read_tracks`)."""
-    import sys
-
-    from ..data.tracks import read_tracks
-
     demos, problems = read_tracks(path, control_period=cfg.world.control_period_s,
                                   maneuver_names=cfg.agents.maneuvers, frame=frame,
                                   min_length=cfg.intent.window)

@@ -14,8 +14,7 @@ Covariance ``cov_source``:
   With the marginal covariance instead, a tube's early clocks (all demonstrations start at
   the origin, so Sigma is near the floor) carry far sharper densities than its late ones
   and every cruising window is drawn to the first clocks of whichever maneuver starts by
-  cruising; measured on the world's held-out demonstrations this costs accuracy, FDE and
-  an order of magnitude in NLL.
+  cruising, which costs accuracy, FDE and NLL on held-out drivers (README, *Intent recognition*).
 * ``"marginal"``: C = Sigma[M][k_j], eq. 5 as printed.
 
 Clocks with fewer than w predecessors (i < w - 1, so some k_j < 0) need a rule for where
@@ -63,10 +62,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..options import CovSource, ShortRule, values
 from .tubes import TubeLibrary
 
-SHORT_RULES = ("extrapolate", "exclude", "clamp")
-COV_SOURCES = ("displacement", "marginal")
+SHORT_RULES = values(ShortRule)
+COV_SOURCES = values(CovSource)
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 

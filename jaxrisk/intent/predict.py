@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
+from ..options import CovSource, values
 from .filter import IntentModel, filter_step
 from .tubes import TubeLibrary, cruise_frame
 
@@ -36,7 +37,7 @@ class Prediction(NamedTuple):
     pruned_mass: jax.Array
 
 
-COV_MODES = ("displacement", "marginal")
+COV_MODES = values(CovSource)
 
 
 def _chol_2x2(cov):

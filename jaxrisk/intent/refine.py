@@ -1,10 +1,10 @@
-"""Differentiable refinement of flow tubes with optax, and window-level evaluation.
+"""Differentiable refinement of flow tubes with optax.
 
 Alg. 1 fits tubes by moments of DTW-aligned demonstrations; nothing in it looks at how well
 the recognizer then classifies or predicts. :func:`refine` tunes a fitted library by
 gradient descent on exactly that.
 
-Training data (:func:`make_windows`): triples cut from labelled demonstrations or tracks,
+Training data (:func:`jaxrisk.intent.windows.make_windows`): triples cut from labelled demonstrations or tracks,
 (observed window o_{e-w+1..e} of w positions, true maneuver label, true future x_{e+1..e+h}),
 one per newest index e = w-1, w-1+stride, ... of each demonstration. Where the demonstration
 ends before e + h the future is padded and masked; the prediction itself continues past
@@ -45,20 +45,14 @@ parameters with the lowest validation objective are returned (early stopping aft
 ``patience`` evaluations without improvement). If no step improves on the fitted library,
 the fitted library is returned unchanged.
 
-Evaluation (:func:`window_outcomes`, :func:`summarize_outcomes`) runs the real recognizer
-(pruned :func:`jaxrisk.intent.predict.predict`) on each window and scores it with
-:func:`jaxrisk.intent.evaluate._pair_metrics`, so the metric definitions are those of
-``intent.json``: ADE/FDE of the probability-weighted mixture mean, NLL per position under
-the mixture renormalised over the kept branches, Brier score, constant-velocity errors.
+Evaluation lives in :mod:`jaxrisk.intent.metrics` (the definitions of ``intent.json``).
 """
 
 from __future__ import annotations
 
 import functools
-import json
 import time
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -67,112 +61,20 @@ import numpy as np
 import optax
 from jax.scipy.special import logsumexp
 
-from .. import argtypes
-from . import evaluate as intent_eval
 from . import predict as pr
-from .filter import IntentModel, Transitions, filter_step, make_intent_model, uniform_log_prior
+from .filter import WINDOW_SCHEMES, IntentModel, Transitions, make_intent_model, window_posterior
 from .likelihood import LikelihoodTables, likelihood_tables
-from .tubes import TubeLibrary, cruise_frame, validate_library
+from .tubes import TubeLibrary, validate_library
+from .windows import Windows
 
-SCHEMES = ("window", "recursive")
 OPTIMIZERS = {"adam": optax.adam, "adamw": optax.adamw, "sgd": optax.sgd,
               "rmsprop": optax.rmsprop}
 # The fitted covariance minus the floor is singular at clock 0 (every demonstration starts at
 # the origin); its Cholesky factor starts from this fraction of the floor instead of 0.
 _JITTER_FRACTION = 1e-4
 _LOG_2PI = float(np.log(2.0 * np.pi))
-_EVAL_CHUNK = 256
-
-
-# --- windows -----------------------------------------------------------------------------------
-
-
-class Windows(NamedTuple):
-    """N (observed window, label, future) triples cut from demonstrations.
-
-    Fields:
-      obs:         (N, w, 2) float32, observed positions, newest last (the demos' frame).
-      label:       (N,) int32, true maneuver index.
-      future:      (N, h, 2) float32, true positions 1..h steps after the newest observed
-                   one; past the demonstration's end, its last point (masked).
-      future_mask: (N, h) bool, True where ``future`` is a real observation.
-      demo:        (N,) int32, index of the source demonstration.
-      end:         (N,) int32, index in it of the newest observed point.
-    """
-
-    obs: np.ndarray
-    label: np.ndarray
-    future: np.ndarray
-    future_mask: np.ndarray
-    demo: np.ndarray
-    end: np.ndarray
-
-    @property
-    def window(self) -> int:
-        return self.obs.shape[1]
-
-    @property
-    def horizon(self) -> int:
-        return self.future.shape[1]
-
-    def take(self, idx) -> "Windows":
-        idx = np.asarray(idx)
-        return Windows(*(np.asarray(x)[idx] for x in self))
-
-
-def make_windows(demos, window: int, horizon: int, stride: int = 1) -> Windows:
-    """Cut every (window, label, future) triple of ``demos`` (module docstring); host-side.
-
-    demos: an object with ``positions`` (N, T, 2), ``lengths`` (N,), ``maneuver`` (N,) (a
-    ``Demonstrations``). Newest indices e run over w-1, w-1+stride, ... < length; demos
-    shorter than w give none. Raises ValueError for unlabelled (-1) demonstrations, NaN/inf
-    positions, or when no window fits.
-    """
-    if window < 2 or horizon < 1 or stride < 1:
-        raise ValueError(f"need window >= 2, horizon >= 1, stride >= 1; got {window}, "
-                         f"{horizon}, {stride}")
-    pos = np.asarray(demos.positions, np.float32)
-    lengths = np.asarray(demos.lengths, np.int64)
-    label = np.asarray(demos.maneuver, np.int64)
-    if np.any(label < 0):
-        raise ValueError(f"demonstration {int(np.flatnonzero(label < 0)[0])} is unlabelled; "
-                         "refinement needs the true maneuver of every window")
-    t_max = pos.shape[1]
-    inside = np.arange(t_max)[None, :] < lengths[:, None]
-    bad = np.flatnonzero(~np.all(np.isfinite(pos) | ~inside[..., None], axis=(1, 2)))
-    if bad.size:
-        raise ValueError(f"demonstration {int(bad[0])} has NaN/inf positions within its length")
-    ends = np.arange(window - 1, t_max, stride)
-    demo, which = np.nonzero(ends[None, :] < lengths[:, None])
-    if demo.size == 0:
-        raise ValueError(f"no demonstration has the {window} points a window needs")
-    end = ends[which]
-    obs = pos[demo[:, None], end[:, None] - window + 1 + np.arange(window)[None, :]]
-    t_future = end[:, None] + 1 + np.arange(horizon)[None, :]
-    mask = t_future < lengths[demo][:, None]
-    future = pos[demo[:, None], np.minimum(t_future, lengths[demo][:, None] - 1)]
-    return Windows(obs=obs, label=label[demo].astype(np.int32), future=future,
-                   future_mask=mask, demo=demo.astype(np.int32), end=end.astype(np.int32))
-
-
-def split_groups(groups, val_fraction: float, seed: int):
-    """Split items by group into (train_idx, val_idx): every group lands wholly on one side.
-
-    groups (N,) hashable-by-value ints; about ``val_fraction`` of the groups (at least one,
-    and at least one left for training) go to validation, chosen by
-    ``jax.random.permutation(PRNGKey(seed))``.
-    """
-    if not 0.0 < val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction!r}")
-    groups = np.asarray(groups)
-    unique, inverse = np.unique(groups, return_inverse=True)
-    if unique.size < 2:
-        raise ValueError("a train/validation split needs at least two groups")
-    n_val = int(np.clip(round(val_fraction * unique.size), 1, unique.size - 1))
-    order = np.asarray(jax.random.permutation(jax.random.PRNGKey(seed), unique.size))
-    is_val = np.zeros(unique.size, bool)
-    is_val[order[:n_val]] = True
-    return np.flatnonzero(~is_val[inverse]), np.flatnonzero(is_val[inverse])
+_VAL_CHUNK = 256
+"""Validation windows per batch of the validation objective."""
 
 
 # --- parameters ----------------------------------------------------------------------------------
@@ -307,24 +209,6 @@ def _traced_model(lib: TubeLibrary, successor, switch_prob, temperature, window:
                         pair=likelihood_tables(lib, 2, short_rule, cov_source),
                         trans=Transitions(successor=successor, switch_prob=switch_prob))
     return temper_model(model, temperature)
-
-
-def window_posterior(model: IntentModel, obs, scheme: str = "window") -> jax.Array:
-    """log p(M, i | window) (M, L) of one window (w, 2), starting from the filter's uniform
-    prior (module docstring); scheme "window" or "recursive"."""
-    uniform = uniform_log_prior(model.lib)
-    if scheme == "window":
-        return filter_step(model, uniform, obs, "window").log_post
-    if scheme != "recursive":
-        raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
-
-    framed = cruise_frame(model.lib, obs)[0]
-
-    def body(log_post, j):
-        pair = jax.lax.dynamic_slice_in_dim(framed, j, 2)
-        return filter_step(model, log_post, pair, "recursive", in_tube_frame=True).log_post, None
-
-    return jax.lax.scan(body, uniform, jnp.arange(obs.shape[0] - 1))[0]
 
 
 # --- objective -----------------------------------------------------------------------------------
@@ -588,8 +472,8 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
       (refined TubeLibrary, RefineReport). Raises FloatingPointError when the objective
       becomes non-finite.
     """
-    if scheme not in SCHEMES:
-        raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+    if scheme not in WINDOW_SCHEMES:
+        raise ValueError(f"scheme must be one of {WINDOW_SCHEMES}, got {scheme!r}")
     if switch_prob and scheme == "window":
         raise ValueError("switch_prob=True has no effect under scheme 'window' (its prior is "
                          "uniform and predictions do not branch on switches); use scheme "
@@ -619,7 +503,7 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
     n_train = len(train_windows.label)
     batch = min(batch_size, n_train)
     train = device_windows(train_windows)
-    val, val_weight = _chunked(val_windows, min(_EVAL_CHUNK, len(val_windows.label)))
+    val, val_weight = _chunked(val_windows, min(_VAL_CHUNK, len(val_windows.label)))
     key = jax.random.PRNGKey(seed)
     chunk_c, t_chunk = _compiled(
         _train_chunk, dict(tx=tx, n_train=n_train, batch=batch, eval_every=eval_every,
@@ -680,348 +564,3 @@ def refined_model(lib: TubeLibrary, report: RefineReport, window: int, successor
                                  report.temperature, short_rule, cov_source)
 
 
-# --- evaluation ----------------------------------------------------------------------------------
-
-
-class Outcomes(NamedTuple):
-    """The recognizer's result on N windows (``window_outcomes``).
-
-    Fields:
-      log_probs: (N, M) float32, log p(M | window).
-      err_mean:  (N, h) float32, distance (m) of the mixture mean from the true position.
-      nll:       (N, h) float32, -log p(true position) under the (renormalised) mixture.
-      err_cv:    (N, h) float32, distance of the constant-velocity extrapolation.
-    """
-
-    log_probs: jax.Array
-    err_mean: jax.Array
-    nll: jax.Array
-    err_cv: jax.Array
-
-
-@functools.partial(jax.jit, static_argnames=("horizon", "scheme", "max_branches", "cov_mode"))
-def _outcomes(model: IntentModel, obs, future, horizon: int, scheme: str, eps: float,
-              max_branches: int, cov_mode: str) -> Outcomes:
-    key = jax.random.PRNGKey(0)  # _pair_metrics also draws samples; they are not used here
-
-    def one(o, f):
-        log_post = window_posterior(model, o, scheme)
-        pred = pr.predict(model, log_post, o, horizon, eps, max_branches, cov_mode)
-        err_mean, _, nll, err_cv = intent_eval._pair_metrics(pred, o, f, key, 1)
-        return Outcomes(logsumexp(log_post, axis=-1), err_mean, nll, err_cv)
-
-    return jax.lax.map(lambda x: one(*x), (obs, future), batch_size=_EVAL_CHUNK)
-
-
-def window_outcomes(model: IntentModel, windows: Windows, *, scheme: str = "window",
-                    eps: float = 1e-4, max_branches: int = 32,
-                    cov_mode: str = "displacement") -> Outcomes:
-    """Run the recognizer (posterior, pruned hybrid prediction) on every window."""
-    dtype = model.lib.mean.dtype
-    return _outcomes(model, jnp.asarray(windows.obs, dtype), jnp.asarray(windows.future, dtype),
-                     windows.horizon, scheme, eps, max_branches, cov_mode)
-
-
-def classification_summary(probs, label, log_probs=None) -> dict:
-    """accuracy, Brier (sum over maneuvers of (p_M - 1[M true])^2) and, given log_probs,
-    maneuver NLL (-log p(M true)), means over windows; probs (N, M), label (N,)."""
-    probs, label = np.asarray(probs, np.float64), np.asarray(label)
-    onehot = np.eye(probs.shape[1])[label]
-    out = {"accuracy": float(np.mean(probs.argmax(1) == label)),
-           "brier": float(np.mean(np.sum((probs - onehot) ** 2, axis=1))),
-           "windows": int(len(label))}
-    if log_probs is not None:
-        lp = np.asarray(log_probs, np.float64)[np.arange(len(label)), label]
-        out["maneuver_nll"] = float(-lp.mean())
-    return out
-
-
-def summarize_outcomes(out: Outcomes, windows: Windows, select=None) -> dict:
-    """Metrics over the windows (``select``: optional bool mask or indices).
-
-    Classification metrics over all selected windows. Future metrics over the selected
-    windows with at least one observed future step (``with_future``): ADE, NLL and CV ADE
-    average each window's observed steps, then the windows; FDE and CV FDE are the errors
-    at step h of the windows whose whole horizon is observed (``complete``; None if none).
-    """
-    idx = np.arange(len(windows.label)) if select is None else np.asarray(select)
-    if idx.dtype == bool:
-        idx = np.flatnonzero(idx)
-    if idx.size == 0:
-        raise ValueError("no window selected")
-    log_probs = np.asarray(out.log_probs, np.float64)[idx]
-    res = classification_summary(np.exp(log_probs), windows.label[idx], log_probs)
-    mask = np.asarray(windows.future_mask[idx])
-    has, full = mask.any(axis=1), mask.all(axis=1)
-    res.update(with_future=int(has.sum()), complete=int(full.sum()))
-    if has.any():
-        err, nll, cv = (np.asarray(x, np.float64)[idx] for x in (out.err_mean, out.nll,
-                                                                  out.err_cv))
-        per_window = lambda x: (np.sum(x * mask, 1)[has] / mask.sum(1)[has]).mean()
-        res.update(ade_m=float(per_window(err)), nll=float(per_window(nll)),
-                   cv_ade_m=float(per_window(cv)))
-        res.update(fde_m=float(err[full, -1].mean()) if full.any() else None,
-                   cv_fde_m=float(cv[full, -1].mean()) if full.any() else None)
-    return res
-
-
-def check_finite_outcomes(out: Outcomes, what: str) -> None:
-    """Raise FloatingPointError when any metric input is NaN (log_probs may be -inf)."""
-    for name, x in out._asdict().items():
-        if np.isnan(np.asarray(x)).any():
-            raise FloatingPointError(f"{what}: {name} contains NaN")
-
-
-# --- report --------------------------------------------------------------------------------------
-
-
-class RefineSettings(NamedTuple):
-    """Sizes of the report run (``quick`` shrinks them for smoke runs)."""
-
-    per_maneuver: int | None   # demonstrations per maneuver; None: the config's
-    steps: int
-    eval_every: int
-    patience: int
-    batch_size: int
-    lr: float
-    stride: int                # window stride in the synthetic demonstrations
-    val_fraction: float
-    seed: int
-
-
-FULL = RefineSettings(per_maneuver=None, steps=600, eval_every=20, patience=5, batch_size=128,
-                      lr=0.05, stride=2, val_fraction=0.2, seed=0)
-QUICK = RefineSettings(per_maneuver=12, steps=20, eval_every=10, patience=2, batch_size=64,
-                       lr=0.05, stride=4, val_fraction=0.25, seed=0)
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-SCENARIOS = ("left_turn", "lane_change")
-METRICS = ("accuracy", "maneuver_nll", "brier", "nll", "ade_m", "fde_m")
-
-
-def _config_demos(cfg, seed: int, per_maneuver: int, cache_dir: Path | None):
-    """Demonstrations of ``cfg`` for ``seed``; reuses ``cache_dir/demos_<name>.npz`` (written
-    by ``jaxrisk reproduce``) when its track ids say it holds exactly these draws."""
-    from ..world.demos import generate_demonstrations, load_demonstrations
-
-    if cache_dir is not None:
-        path = Path(cache_dir) / f"demos_{cfg.name}.npz"
-        if path.exists():
-            demos = load_demonstrations(path)
-            m = len(cfg.agents.maneuvers)
-            expected = (seed * 1_000_000 + np.repeat(np.arange(m), per_maneuver) * 100_000
-                        + np.tile(np.arange(per_maneuver), m))
-            if np.array_equal(demos.seeds, expected):
-                return demos
-    return generate_demonstrations(cfg, seed, per_maneuver)
-
-
-def synthetic_refinement(cfg, demos, heldout, settings: RefineSettings = FULL) -> dict:
-    """Fit on ``demos`` (the config's ``demo_seed`` draws), refine on a split of them (by
-    demonstration), evaluate before/after on windows of ``heldout`` (``heldout_seed``)."""
-    from .from_config import fit_library, horizon_steps
-
-    i = cfg.intent
-    if i.scheme not in SCHEMES:
-        raise ValueError(f"{cfg.name}: refinement supports schemes {SCHEMES}, the config uses "
-                         f"{i.scheme!r}")
-    lib = fit_library(cfg, demos)
-    w, h = i.window, horizon_steps(cfg)
-    successors = list(i.successors)
-    train_idx, val_idx = split_groups(np.arange(len(demos.lengths)), settings.val_fraction,
-                                      settings.seed)
-    train = make_windows(demos.subset(train_idx), w, h, settings.stride)
-    val = make_windows(demos.subset(val_idx), w, h, settings.stride)
-    test = make_windows(heldout, w, h, settings.stride)
-    refined, report = refine(
-        lib, train, val, steps=settings.steps, lr=settings.lr, seed=settings.seed,
-        patience=settings.patience, successors=successors, init_switch_prob=i.switch_prob,
-        scheme=i.scheme, batch_size=settings.batch_size, eval_every=settings.eval_every)
-    models = {"before": make_intent_model(lib, w, successors=successors,
-                                          switch_prob=i.switch_prob),
-              "after": refined_model(refined, report, w, successors)}
-    result = {"scenario": cfg.name, "maneuvers": list(lib.names), "window": w, "horizon_steps": h,
-              "control_period_s": cfg.world.control_period_s,
-              "windows": {"train": len(train.label), "val": len(val.label),
-                          "test": len(test.label)},
-              "refine": report.summary()}
-    for name, model in models.items():
-        out = window_outcomes(model, test, scheme=i.scheme, eps=i.epsilon,
-                              max_branches=i.max_branches)
-        check_finite_outcomes(out, f"{cfg.name} {name}")
-        result[name] = summarize_outcomes(out, test)
-    return result
-
-
-def plot_report(report: dict, path: Path) -> None:
-    """figures/refine.png: validation curves, before/after bars, real accuracy against time."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    sets = [(k, v) for k, v in report["datasets"].items()]
-    fig, axes = plt.subplots(2, 4, figsize=(17, 8.2))
-    for ax, (name, d) in zip(axes[0, :3], sets):
-        r = d["refine"]
-        ax.plot(np.arange(1, len(r["train_loss"]) + 1), r["train_loss"], color="0.75",
-                lw=0.8, label="train (mini-batch)")
-        ax.plot(r["eval_step"], r["val_loss"], "o-", ms=3, color="C0", label="validation")
-        ax.axvline(r["best_step"], color="C3", ls="--", lw=1, label=f"best step {r['best_step']}")
-        ax.set(title=f"{name}: objective", xlabel="optimizer step", ylabel="nats")
-        ax.legend(fontsize=8)
-    for ax in axes[0, len(sets):3]:
-        ax.axis("off")
-    ax = axes[0, 3]
-    real = report.get("real_by_time")
-    if real:
-        for label, key, style in (("fitted tubes", "before", "o-"), ("refined", "after", "s-"),
-                                  ("lateral-speed threshold", "threshold", "^--")):
-            ax.plot(real["tau_s"], real[key], style, ms=4, label=label)
-        ax.set(title="GPS trip 3: lane-change accuracy", xlabel="t - t_lc (s)",
-               ylabel="accuracy", ylim=(0, 1.02))
-        ax.legend(fontsize=8)
-    else:
-        ax.axis("off")
-    panels = (("accuracy", "accuracy"), ("brier", "Brier score"),
-              ("nll", "future NLL (nats / position)"), ("ade_m", "ADE (m)"))
-    x = np.arange(len(sets))
-    for ax, (key, title) in zip(axes[1], panels):
-        before = [d["before"].get(key, np.nan) for _, d in sets]
-        after = [d["after"].get(key, np.nan) for _, d in sets]
-        ax.bar(x - 0.2, before, 0.4, label="fitted (Alg. 1)", color="C0")
-        ax.bar(x + 0.2, after, 0.4, label="refined", color="C1")
-        for xi, b, a in zip(x, before, after):
-            ax.text(xi - 0.2, b, f"{b:.3g}", ha="center", va="bottom", fontsize=7)
-            ax.text(xi + 0.2, a, f"{a:.3g}", ha="center", va="bottom", fontsize=7)
-        if key == "ade_m":
-            cv = [d["before"].get("cv_ade_m", np.nan) for _, d in sets]
-            ax.scatter(x, cv, marker="_", s=900, linewidths=2, color="k", zorder=3,
-                       label="constant velocity")
-            ax.legend(fontsize=8)
-        ax.set_xticks(x, [n for n, _ in sets], fontsize=8)
-        ax.set_title(f"held-out {title}")
-    axes[1, 0].legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def run_refine_report(out_dir, figures_dir, quick: bool = False, data_root=None,
-                      demos_dir=None) -> dict:
-    """Write ``out_dir/refine.json``, ``out_dir/real_eval.json`` (when the GPS data folder is
-    present) and ``figures_dir/refine.png``; returns the refine.json payload.
-
-    Synthetic scenarios: configs/left_turn.toml and configs/lane_change.toml (demonstrations
-    reused from ``demos_dir``, default ``out_dir``, when ``jaxrisk reproduce`` saved them
-    there). Real data: :func:`jaxrisk.data.real_eval.real_eval` on ``data_root`` (default: its DATA_ROOT).
-    """
-    # Imported here: jaxrisk.data.real_eval builds on this module.
-    from ..config import load_config
-    from ..data import real_eval as real
-
-    t_start = time.perf_counter()
-    out_dir, figures_dir = Path(out_dir), Path(figures_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    settings = QUICK if quick else FULL
-    report = {"settings": settings._asdict(), "objective": "maneuver NLL + per-step future "
-              "mixture NLL (nats), see jaxrisk.intent.refine", "datasets": {}}
-    for name in SCENARIOS:
-        cfg = load_config(CONFIG_DIR / f"{name}.toml")
-        n = settings.per_maneuver or cfg.experiment.demos_per_maneuver
-        demos = _config_demos(cfg, cfg.experiment.demo_seed, n, demos_dir or out_dir)
-        heldout = _config_demos(cfg, cfg.experiment.heldout_seed, n, None)
-        report["datasets"][name] = synthetic_refinement(cfg, demos, heldout, settings)
-    root = Path(data_root) if data_root is not None else real.DATA_ROOT
-    if real.data_available(root):
-        result = real.real_eval(root, quick=quick, seed=settings.seed)
-        real.write_json(out_dir / "real_eval.json", result)
-        pooled = result["models"]
-        report["datasets"]["gps_lane_changes"] = {
-            "refine": result["refine"], "before": pooled["before"]["all"],
-            "after": pooled["after"]["all"], "windows": result["windows"]}
-        report["real_by_time"] = real.accuracy_curves(result)
-    else:
-        report["real_skipped"] = f"{root} not found: real-data evaluation skipped"
-        print(report["real_skipped"])
-    report["wall_s"] = round(time.perf_counter() - t_start, 1)
-    (out_dir / "refine.json").write_text(json.dumps(report, indent=2))
-    plot_report(report, figures_dir / "refine.png")
-    for name, d in report["datasets"].items():
-        b, a = d["before"], d["after"]
-        print(f"{name}: " + ", ".join(f"{k} {b.get(k, float('nan')):.3f} -> "
-                                      f"{a.get(k, float('nan')):.3f}" for k in METRICS))
-    print(f"wrote {out_dir / 'refine.json'} and {figures_dir / 'refine.png'} "
-          f"in {report['wall_s']} s")
-    return report
-
-
-# --- command line --------------------------------------------------------------------------------
-
-
-def _cmd_refine(args) -> int:
-    from ..config import load_config
-    from ..world.demos import load_demonstrations
-    from .from_config import demos_from_tracks, fit_library, horizon_steps
-    from .tubes import load_library, save_library
-
-    if args.report:
-        run_refine_report(args.report, args.figures, quick=args.quick)
-        return 0
-    if not args.config or not args.out:
-        raise SystemExit("jaxrisk refine: --config and --out are required without --report")
-    cfg = load_config(args.config)
-    e, i = cfg.experiment, cfg.intent
-    if args.tracks:
-        demos = demos_from_tracks(cfg, args.tracks, args.frame)
-    elif args.demos:
-        demos = load_demonstrations(args.demos)
-    else:
-        demos = _config_demos(cfg, e.demo_seed, e.demos_per_maneuver, None)
-    lib = load_library(args.library) if args.library else fit_library(cfg, demos)
-    w, h = i.window, horizon_steps(cfg)
-    train_idx, val_idx = split_groups(np.arange(len(demos.lengths)), args.val_fraction, args.seed)
-    train = make_windows(demos.subset(train_idx), w, h, args.stride)
-    val = make_windows(demos.subset(val_idx), w, h, args.stride)
-    refined, report = refine(lib, train, val, steps=args.steps, lr=args.lr, seed=args.seed,
-                             patience=args.patience, successors=list(i.successors),
-                             init_switch_prob=i.switch_prob, scheme=i.scheme,
-                             batch_size=args.batch_size, eval_every=args.eval_every)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_library(out, refined)
-    sidecar = out.with_suffix(".json")
-    sidecar.write_text(json.dumps(report.summary(), indent=2))
-    print(f"wrote {out} (refined library) and {sidecar} (report: temperature "
-          f"{report.temperature:.3f}, switch_prob {report.switch_prob:.4f}); validation "
-          f"objective {report.val_loss[0]:.4f} -> {report.val_loss.min():.4f} at step "
-          f"{report.best_step}; {report.steps_per_s:.1f} steps/s, "
-          f"{report.windows_per_s:.0f} windows/s")
-    return 0
-
-
-def add_refine_command(subparsers) -> None:
-    """``jaxrisk refine``: refine a scenario's tubes (or, with --report, the whole report)."""
-    s = subparsers.add_parser("refine", help="refine flow tubes with optax (differentiable "
-                              "recognizer and predictor)")
-    s.add_argument("--config", help="scenario TOML")
-    s.add_argument("--out", help="refined library (.npz); the report goes next to it (.json)")
-    s.add_argument("--demos", default=None, help="demonstrations .npz (default: generate the "
-                   "config's demo_seed demonstrations)")
-    s.add_argument("--tracks", default=None, help="recorded tracks CSV (track_id,t,x,y,label) "
-                   "instead of demonstrations")
-    s.add_argument("--frame", default="world", choices=["world", "road"], help="coordinates of --tracks")
-    s.add_argument("--pfts", "--library", dest="library", default=None,
-                   help="start from this library .npz (default: fit the demonstrations or tracks)")
-    s.add_argument("--steps", type=argtypes.positive_int, default=FULL.steps)
-    s.add_argument("--lr", type=argtypes.positive_float, default=FULL.lr)
-    s.add_argument("--seed", type=int, default=FULL.seed)
-    s.add_argument("--patience", type=argtypes.positive_int, default=FULL.patience)
-    s.add_argument("--batch-size", type=argtypes.positive_int, default=FULL.batch_size)
-    s.add_argument("--eval-every", type=argtypes.positive_int, default=FULL.eval_every)
-    s.add_argument("--stride", type=argtypes.positive_int, default=FULL.stride)
-    s.add_argument("--val-fraction", type=argtypes.open_fraction, default=FULL.val_fraction)
-    s.add_argument("--report", default=None, help="instead: write refine.json and "
-                   "real_eval.json to this directory")
-    s.add_argument("--figures", default="figures", help="with --report: figure directory")
-    s.add_argument("--quick", action="store_true", help="with --report: a small smoke run")
-    s.set_defaults(func=_cmd_refine)

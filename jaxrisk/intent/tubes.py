@@ -50,9 +50,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from ..options import Reference, values
 from . import dtw
 
-REFERENCES = ("medoid", "first", "longest")
+REFERENCES = values(Reference)
 FORMAT_VERSION = 1
 _ARRAY_KEYS = ("mean", "cov", "mask", "length", "disp_cov")
 START_FRAME = (0.0, 0.0)

@@ -3,7 +3,7 @@
 A child's share of the risk bound is not fixed in advance (it depends on what its siblings
 spend), so instead of one value per node the solver keeps, per subtree, every deterministic
 policy that is not dominated in (expected cost, execution risk). Same model semantics as
-``jaxrisk.planner.search`` (terminal values, pruned mass as failure, er formula).
+``jaxrisk.planner.problem`` (terminal values, pruned mass as failure, er formula).
 
 * terminal node: the single point (h(b), r(b));
 * AND node (b, a): Minkowski sum of the children's frontiers weighted by p_i, plus cost(b, a),
@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 
-from jaxrisk.planner.search import (
+from .problem import (
     CCProblem,
     SearchResult,
     TreeGuard,
@@ -37,8 +37,8 @@ from jaxrisk.planner.search import (
     failed_result,
     node_heuristic,
     node_risk,
-    rao_star,
 )
+from .rao_star import rao_star
 
 RISK_SLACK = 1e-7
 """Absolute slack on the risk lower bound before a point is dropped (covers the rounding of

@@ -42,7 +42,8 @@ import numpy as np
 from ..intent.predict import Prediction
 from ..risk.tables import RiskTable, risk_tables
 from ..world.scenario import Scenario, WorldState
-from .search import SearchResult, solve
+from .problem import SearchResult
+from .registry import solve
 
 
 class PlanningTables(NamedTuple):
@@ -78,7 +79,7 @@ def make_planning_tables(scenario: Scenario, horizon: int, clocks: int):
     def build(state: WorldState, pred: Prediction, draws):
         paths, s = jax.vmap(lambda q: scenario.ego_rollout(state, q, clocks))(seqs)
         table = risk_tables(paths, pred, state.mask[1:], draws, safety, num_maneuvers=num_maneuvers,
-                            steps_per_decision=clocks, horizon=horizon)
+                            decision_clocks=clocks, horizon=horizon)
         return PlanningTables(risk=table, ego_s=s[:, clocks - 1::clocks], ego_s0=state.kin.s[0],
                               valid_actions=scenario.ego_action_valid(state))
 
@@ -243,9 +244,8 @@ def gc_paused():
     everything acyclic; the search tree's parent/child cycles wait for the next collection).
 
     A search allocates about ten objects per node, which triggers collections; with JAX's many
-    live objects in the heap a full one costs 50-150 ms on CPU and lands on whichever plan
-    triggers it (a 5-agent, H = 3 lane-change RAO* of 622 expansions: 39-43 ms paused, 41-198 ms
-    with the collector on, 2-core CPU).
+    live objects in the heap a full collection costs more than a typical search and lands on
+    whichever plan triggers it.
     """
     enabled = gc.isenabled()
     gc.disable()

@@ -95,8 +95,8 @@ def window_hits(ego: jax.Array, mean: jax.Array, chol: jax.Array, z: jax.Array, 
     A step with non-finite ego/mean/chol counts as a collision for every draw (conservative;
     tested once per step rather than per draw, which keeps the inner loop at a few flops).
     The scan over steps is fully unrolled: windows are short (c steps) and the unrolled form
-    lets XLA fuse the whole window into one pass with the hit flags in registers, about 10x
-    faster on CPU than reducing a materialised (..., T, K) distance array.
+    lets XLA fuse the whole window into one pass with the hit flags in registers instead of
+    reducing a materialised (..., T, K) distance array.
     """
     per_draw = jax.vmap(sq_distance, in_axes=(None, None, None, 0))
     finite = (

@@ -1,6 +1,6 @@
 """Risk tables: everything RAO* needs about near-collision risk, in one jitted call per search.
 
-Time bases (DESIGN.md): control periods t = 0..H*c-1 index both ``ego_paths[:, t]`` and the
+Time bases (README, *The world*): control periods t = 0..H*c-1 index both ``ego_paths[:, t]`` and the
 prediction's future step t+1 (``pred.mean[:, t]``); decision step d (0-based) covers control
 periods d*c .. (d+1)*c-1. Prediction steps beyond H*c are ignored (not even read for NaN checks).
 
@@ -97,13 +97,13 @@ def _prefix_codes(labels: jax.Array, base: int) -> jax.Array:
     return labels.astype(jnp.int32) @ place
 
 
-def _branch_window_hits(ego_paths, mean, chol, z, safety_sq, num_actions, horizon, steps_per_decision):
+def _branch_window_hits(ego_paths, mean, chol, z, safety_sq, num_actions, horizon, decision_clocks):
     """Hits of one agent branch against every distinct ego prefix, per decision step.
 
     ego_paths (P, H*c, 2), mean (H*c, 2), chol (H*c, 2, 2), z (K, 2). Returns a tuple over depths
     d of (A^(d+1), K) bool: draw k nears ego prefix q at some control period of step d.
     """
-    c = steps_per_decision
+    c = decision_clocks
     per_prefix = jax.vmap(window_hits, in_axes=(0, None, None, None, None))
     # Static loop over depths: each depth has its own number A^(d+1) of distinct ego prefixes,
     # taken from the first sequence of each prefix group.
@@ -159,13 +159,13 @@ def _first_hit_stats(hits, num_actions):
     return jnp.stack(alphas, axis=-1), jnp.stack(betas, axis=-1)
 
 
-def _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, steps_per_decision, horizon):
+def _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, decision_clocks, horizon):
     """Static shape checks at trace time; returns the number of ego actions A."""
-    if horizon < 1 or steps_per_decision < 1 or num_maneuvers < 1:
-        raise ValueError(f"horizon, steps_per_decision, num_maneuvers must be >= 1, got {horizon}, {steps_per_decision}, {num_maneuvers}")
+    if horizon < 1 or decision_clocks < 1 or num_maneuvers < 1:
+        raise ValueError(f"horizon, decision_clocks, num_maneuvers must be >= 1, got {horizon}, {decision_clocks}, {num_maneuvers}")
     num_seq, periods, two = ego_paths.shape
-    if two != 2 or periods != horizon * steps_per_decision:
-        raise ValueError(f"ego_paths must be (P, H*c={horizon * steps_per_decision}, 2), got {ego_paths.shape}")
+    if two != 2 or periods != horizon * decision_clocks:
+        raise ValueError(f"ego_paths must be (P, H*c={horizon * decision_clocks}, 2), got {ego_paths.shape}")
     num_actions = round(num_seq ** (1.0 / horizon))
     if num_actions**horizon != num_seq:
         raise ValueError(f"ego_paths has P={num_seq} sequences, not A^H for any integer A with H={horizon}")
@@ -181,7 +181,7 @@ def _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, steps_per_decis
     return num_actions
 
 
-@functools.partial(jax.jit, static_argnames=("num_maneuvers", "steps_per_decision", "horizon"))
+@functools.partial(jax.jit, static_argnames=("num_maneuvers", "decision_clocks", "horizon"))
 def risk_tables(
     ego_paths: jax.Array,
     pred: Prediction,
@@ -190,7 +190,7 @@ def risk_tables(
     safety_distance,
     *,
     num_maneuvers: int,
-    steps_per_decision: int,
+    decision_clocks: int,
     horizon: int,
 ) -> RiskTable:
     """Build the ``RiskTable`` for one planning problem (vmap over a leading trial axis for B).
@@ -203,23 +203,23 @@ def risk_tables(
       draws: (n, S, K, 2) float32 standard-normal draws, ``agent_branch_draws(key, n, S, K)``
         (common random numbers: reuse the same array across calls; K = draws.shape[2]).
       safety_distance: () float, d_s in metres (traced: sweeping it does not recompile).
-      num_maneuvers: M (static); steps_per_decision: c (static); horizon: H (static).
+      num_maneuvers: M (static); decision_clocks: c (static); horizon: H (static).
     """
-    num_actions = _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, steps_per_decision, horizon)
+    num_actions = _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, decision_clocks, horizon)
     n, s = pred.prob.shape
-    periods = horizon * steps_per_decision
+    periods = horizon * decision_clocks
     num_samples = draws.shape[2]
     codes_total = num_maneuvers**horizon
     mean = pred.mean[:, :, :periods]
     chol = pred.chol[:, :, :periods]
-    labels = pred.maneuver[:, :, : periods : steps_per_decision]  # (n, S, H): maneuver at d*c
+    labels = pred.maneuver[:, :, : periods : decision_clocks]  # (n, S, H): maneuver at d*c
     safety_sq = jnp.asarray(safety_distance, jnp.float32) ** 2
 
     window = functools.partial(
         _branch_window_hits,
         num_actions=num_actions,
         horizon=horizon,
-        steps_per_decision=steps_per_decision,
+        decision_clocks=decision_clocks,
     )
     per_block = jax.vmap(window, in_axes=(None, 0, 0, 0, None))
     valid = pred.valid & agent_mask[:, None]
@@ -282,7 +282,7 @@ def risk_tables(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("num_maneuvers", "steps_per_decision", "horizon", "batch_size"))
+@functools.partial(jax.jit, static_argnames=("num_maneuvers", "decision_clocks", "horizon", "batch_size"))
 def risk_tables_batched(
     ego_paths: jax.Array,
     pred: Prediction,
@@ -291,7 +291,7 @@ def risk_tables_batched(
     safety_distance,
     *,
     num_maneuvers: int,
-    steps_per_decision: int,
+    decision_clocks: int,
     horizon: int,
     batch_size: int | None = None,
 ) -> RiskTable:
@@ -301,15 +301,15 @@ def risk_tables_batched(
     shared by all trials (each trial's estimates stay unbiased; their MC errors are correlated, so
     vmap ``risk_tables`` with per-trial draws where independent errors matter).
     Trials go through ``lax.map`` with ``batch_size`` trials vectorised at a time (None: one at a
-    time). On CPU one trial's working set fits in cache and a vmapped batch of 100 does not:
-    ``jax.vmap(risk_tables)`` gives identical numbers about 2x slower (benchmarks/risk_tables.py).
+    time). On CPU one trial's working set fits in cache and a vmapped batch does not, so
+    ``jax.vmap(risk_tables)`` gives identical numbers more slowly (README, *Benchmarks*).
     """
     one = functools.partial(
         risk_tables,
         draws=draws,
         safety_distance=safety_distance,
         num_maneuvers=num_maneuvers,
-        steps_per_decision=steps_per_decision,
+        decision_clocks=decision_clocks,
         horizon=horizon,
     )
     return jax.lax.map(lambda trial: one(*trial), (ego_paths, pred, agent_mask), batch_size=batch_size)

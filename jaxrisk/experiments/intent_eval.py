@@ -32,21 +32,20 @@ world demonstrations drawn with ``experiment.demo_seed``:
 from __future__ import annotations
 
 import functools
-import json
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import ScenarioConfig, load_config
+from ..config import ScenarioConfig
+from ..intent import filter as flt
+from ..intent import predict as pr
+from ..intent import tubes
+from ..intent.from_config import fit_library, horizon_periods
+from ..intent.metrics import pair_metrics
 from ..world import demos as world_demos
 from ..world.scenario import Scenario
-from . import filter as flt
-from . import predict as pr
-from . import tubes
-from .from_config import fit_library, horizon_steps
 
 POOL_PER_MANEUVER = 10
 PAPER_STEPS = 25
@@ -97,31 +96,6 @@ def heldout_tracks(cfg: ScenarioConfig, seed: int, per_maneuver: int, extra_step
     return tracks.astype(np.float32), demos.lengths, demos.maneuver
 
 
-# --- per-pair metrics --------------------------------------------------------------------------
-
-
-def _pair_metrics(pred: pr.Prediction, window, future, key, k_samples: int):
-    """Errors of one prediction against the true future (h, 2).
-
-    Returns (err_mean (h,), err_samples (k, h), nll (h,), err_cv (h,)).
-    """
-    weight = pred.prob / jnp.sum(pred.prob)
-    mean = jnp.einsum("s,sha->ha", weight, pred.mean)
-    err_mean = jnp.linalg.norm(mean - future, axis=-1)
-    samples = pr.sample_trajectories(key, pred, k_samples)
-    err_samples = jnp.linalg.norm(samples - future, axis=-1)
-    resid = future[None] - pred.mean                                       # (S, h, 2)
-    z = jax.scipy.linalg.solve_triangular(pred.chol, resid[..., None], lower=True)[..., 0]
-    logdet = jnp.sum(jnp.log(jnp.diagonal(pred.chol, axis1=-2, axis2=-1)), -1)
-    logpdf = -0.5 * jnp.sum(z * z, -1) - logdet - jnp.log(2.0 * jnp.pi)
-    logw = jnp.where(weight > 0, jnp.log(jnp.where(weight > 0, weight, 1.0)), -jnp.inf)
-    nll = -jax.nn.logsumexp(logw[:, None] + logpdf, axis=0)
-    velocity = window[-1] - window[-2]
-    steps = jnp.arange(1, future.shape[0] + 1, dtype=future.dtype)[:, None]
-    err_cv = jnp.linalg.norm(window[-1] + steps * velocity - future, axis=-1)
-    return err_mean, err_samples, nll, err_cv
-
-
 @functools.partial(jax.jit, static_argnames=("num_steps", "scheme", "horizon", "max_branches",
                                              "k_samples", "cov_mode"))
 def run_tracks(model: flt.IntentModel, tracks, key, num_steps: int, scheme: str, horizon: int,
@@ -138,7 +112,7 @@ def run_tracks(model: flt.IntentModel, tracks, key, num_steps: int, scheme: str,
             future = jax.lax.dynamic_slice_in_dim(traj, j + w, horizon)
             res, pred = pr.recognize(model, log_prior, window, scheme, horizon, eps,
                                      max_branches, cov_mode)
-            metrics = _pair_metrics(pred, window, future, jax.random.fold_in(key, j), k_samples)
+            metrics = pair_metrics(pred, window, future, jax.random.fold_in(key, j), k_samples)
             return res.log_post, (flt.maneuver_probabilities(res.log_post), res.fallback,
                                   *metrics)
 
@@ -154,7 +128,7 @@ def run_tracks(model: flt.IntentModel, tracks, key, num_steps: int, scheme: str,
 def paper_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tests: int,
                    cov_mode: str = "displacement"):
     lib = model.lib
-    w, h = cfg.intent.window, horizon_steps(cfg)
+    w, h = cfg.intent.window, horizon_periods(cfg)
     num_m = lib.num_maneuvers
     k_pool, k_man, k_pick, k_run = jax.random.split(key, 4)
     pool = jnp.stack([tubes.sample_tube_trajectories(jax.random.fold_in(k_pool, m), lib, m,
@@ -191,7 +165,7 @@ def paper_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tests: int,
 
 def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, lengths,
                      maneuver, cov_mode: str = "displacement"):
-    h, dt = horizon_steps(cfg), cfg.world.control_period_s
+    h, dt = horizon_periods(cfg), cfg.world.control_period_s
     num_steps = int(lengths.max())
     out = {}
     for scheme in flt.SCHEMES:
@@ -238,7 +212,7 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     succ = list(i.successors) if successors is None else successors
     model = flt.make_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
     key = jax.random.PRNGKey(seed)
-    h = horizon_steps(cfg)
+    h = horizon_periods(cfg)
     tracks, lengths, maneuver = heldout_tracks(cfg, e.heldout_seed, e.demos_per_maneuver, h)
     # The paper's scripts score eq. 5 with the per-clock Sigma[M][i] and predict with
     # Sigma[M][i+t]; its test trajectories are independent per-clock draws, which that
@@ -275,38 +249,8 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     }
 
 
-def _cmd_intent(args) -> int:
-    cfg = load_config(args.config)
-    lib, source = None, "demonstrations"
-    if args.pfts:
-        lib, source = tubes.load_library(args.pfts), str(args.pfts)
-    elif args.tracks:
-        from .from_config import library_from_tracks
-
-        lib, source = library_from_tracks(cfg, args.tracks, args.frame), str(args.tracks)
-    result = evaluate(cfg, cov_source=args.likelihood_cov, seed=args.seed, lib=lib, source=source)
-    path = Path(args.out) / "intent.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2))
-    print(summary_line(result) + f" -> {path}")
-    return 0
-
-
 def summary_line(result: dict) -> str:
     p, hd = result["paper_protocol"], result["heldout_protocol"]
     return (f"{result['scenario']}: paper protocol accuracy {p['accuracy']:.4f}, end error "
             f"{p['end_displacement_error_m']:.2f} m; held-out accuracy {hd['accuracy']:.4f}, "
             f"FDE {hd['fde_m']:.2f} m (CV {hd['cv_fde_m']:.2f} m)")
-
-
-def add_intent_command(subparsers) -> None:
-    """``jaxrisk intent``: write ``DIR/intent.json`` for one scenario."""
-    s = subparsers.add_parser("intent", help="evaluate the intent recognizer (paper and held-out protocols)")
-    s.add_argument("--config", required=True, help="scenario TOML")
-    s.add_argument("--pfts", default=None, help="tube library .npz (default: fit the config's demonstrations)")
-    s.add_argument("--tracks", default=None, help="fit the tubes on recorded tracks CSV (track_id,t,x,y,label)")
-    s.add_argument("--frame", default="world", choices=["world", "road"], help="coordinates of --tracks")
-    s.add_argument("--out", required=True, help="directory for intent.json")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--likelihood-cov", default="displacement", choices=("displacement", "marginal"))
-    s.set_defaults(func=_cmd_intent)

@@ -16,7 +16,7 @@ Protocol (``real_eval``; writes ``real_eval.json``):
   full w-point history and the whole h-step future is recorded (keep_lane windows are tiles
   of the same length, evaluated at the same 13 positions). Metrics per window: maneuver
   accuracy, maneuver NLL, Brier score, future NLL, ADE/FDE (definitions of
-  :mod:`jaxrisk.intent.refine`); accuracy against t - t_lc for the lane-change windows;
+  :mod:`jaxrisk.intent.metrics`); accuracy against t - t_lc for the lane-change windows;
   detection latency per lane change = the first t - t_lc from which the true maneuver
   stays the most likely through t_lc + 3 s (undetected when it is not most likely then).
   Not through +6 s: the lateral move is over by then, the window sees lane keeping, and a
@@ -42,10 +42,12 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from ..data import gps_lane_changes as gl
+from ..intent import metrics as mt
 from ..intent import refine as rf
+from ..intent import windows as wn
 from ..intent.filter import make_intent_model
 from ..intent.tubes import build_library_from
-from . import gps_lane_changes as gl
 
 DATA_ROOT = gl.DATA_ROOT
 WINDOW = 4
@@ -99,7 +101,7 @@ def _latency(correct: np.ndarray) -> np.ndarray:
     return np.where(suffix[:, -1], first - TAU_S, np.nan).astype(np.float64)
 
 
-def _time_metrics(pred: np.ndarray, windows: rf.Windows, tau: np.ndarray, select: np.ndarray):
+def _time_metrics(pred: np.ndarray, windows: wn.Windows, tau: np.ndarray, select: np.ndarray):
     """Accuracy against tau and detection latency of lane-change windows in ``select``."""
     change = select & (windows.label != gl.KEEP)
     correct = pred == windows.label
@@ -148,7 +150,7 @@ def real_eval(root=DATA_ROOT, *, window: int = WINDOW, horizon: int = HORIZON,
     lib = build_library_from(demos, cov_floor=COV_FLOOR, cruise_axis=(1.0, 0.0))
     test_set = gl.load_windows(root, (gl.TEST_TRIP,), before_s=TAU_S + window - 1.0,
                                after_s=TAU_S + float(horizon), control_period=CONTROL_PERIOD)
-    test = rf.make_windows(test_set.demos, window, horizon, 1)
+    test = wn.make_windows(test_set.demos, window, horizon, 1)
     event = test_set.meta.t_event_index[test.demo]
     n_test = test_set.demos.lengths[test.demo]
     tau = np.where(event >= 0, test.end - event, test.end - (window - 1) - TAU_S)
@@ -157,30 +159,30 @@ def real_eval(root=DATA_ROOT, *, window: int = WINDOW, horizon: int = HORIZON,
     tau = tau[usable]
     receiver = test_set.meta.receiver[test.demo]
 
-    train_idx, val_idx = rf.split_groups(_groups(meta), val_fraction, seed)
-    train = rf.make_windows(demos.subset(train_idx), window, horizon, 1)
-    val = rf.make_windows(demos.subset(val_idx), window, horizon, 1)
+    train_idx, val_idx = wn.split_groups(_groups(meta), val_fraction, seed)
+    train = wn.make_windows(demos.subset(train_idx), window, horizon, 1)
+    val = wn.make_windows(demos.subset(val_idx), window, horizon, 1)
     refined, report = rf.refine(lib, train, val, seed=seed, successors=list(SUCCESSORS),
                                 **(REFINE_QUICK if quick else REFINE))
     models = {"before": make_intent_model(lib, window, successors=list(SUCCESSORS)),
               "after": rf.refined_model(refined, report, window, list(SUCCESSORS))}
     result = {"models": {}}
     for name, model in models.items():
-        out = rf.window_outcomes(model, test)
-        rf.check_finite_outcomes(out, f"GPS {name}")
+        out = mt.window_outcomes(model, test)
+        mt.check_finite_outcomes(out, f"GPS {name}")
         pred = np.asarray(out.log_probs).argmax(1)
         result["models"][name] = _blocks(
-            test, tau, receiver, lambda sel, out=out: rf.summarize_outcomes(out, test, sel), pred)
+            test, tau, receiver, lambda sel, out=out: mt.summarize_outcomes(out, test, sel), pred)
     cv = {k: {"ade_m": v["cv_ade_m"], "fde_m": v["cv_fde_m"]}
           for k, v in result["models"]["before"].items()}
 
-    every = rf.make_windows(demos, window, horizon, 1)
+    every = wn.make_windows(demos, window, horizon, 1)
     theta = fit_threshold(lateral_speed(every.obs), every.label)
     pred_thr = np.asarray(threshold_classify(lateral_speed(test.obs), theta))
     onehot = np.eye(lib.num_maneuvers)[pred_thr]
     result["models"]["threshold"] = _blocks(
         test, tau, receiver,
-        lambda sel: rf.classification_summary(onehot[sel], test.label[sel]), pred_thr)
+        lambda sel: mt.classification_summary(onehot[sel], test.label[sel]), pred_thr)
     result["models"]["constant_velocity"] = cv
     result.update(
         refine=report.summary(), threshold_mps=theta,
@@ -232,26 +234,3 @@ def format_result(result: dict) -> str:
     lines.append(f"constant velocity: ADE {cv['ade_m']:.2f} m, FDE {cv['fde_m']:.2f} m; "
                  f"threshold {result['threshold_mps']:.3f} m/s")
     return "\n".join(lines)
-
-
-def _cmd_real_eval(args) -> int:
-    root = Path(args.data)
-    if not data_available(root):
-        raise SystemExit(f"jaxrisk real-eval: {root} is not the gps-lane-changes folder")
-    result = real_eval(root, quick=args.quick, seed=args.seed)
-    path = Path(args.out) / "real_eval.json"
-    write_json(path, result)
-    print(format_result(result))
-    print(f"wrote {path}")
-    return 0
-
-
-def add_real_eval_command(subparsers) -> None:
-    """``jaxrisk real-eval``: tubes on the GPS lane-change recordings, before/after refinement."""
-    s = subparsers.add_parser("real-eval", help="evaluate (and refine) flow tubes on the GPS "
-                              "lane-change recordings")
-    s.add_argument("--data", default=str(DATA_ROOT), help="gps-lane-changes folder")
-    s.add_argument("--out", default="results", help="directory for real_eval.json")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--quick", action="store_true", help="small smoke run")
-    s.set_defaults(func=_cmd_real_eval)

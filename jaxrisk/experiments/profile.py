@@ -35,7 +35,6 @@ feasible policy is still timed (the closed loop would take its fallback action t
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -49,31 +48,25 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import logsumexp
 
-from .. import argtypes
 from ..config import ScenarioConfig, load_config, replace
-from ..intent.filter import filter_step, uniform_log_prior
-from ..intent.from_config import fit_library, horizon_steps, intent_model
-from ..intent.predict import predict
+from ..intent.filter import uniform_log_prior
+from ..intent.from_config import fit_library, intent_model
+from ..intent.perception import RecognizerSettings, perceive
 from ..risk.montecarlo import agent_branch_draws
 from ..world.demos import generate_demonstrations
 from ..world.scenario import Scenario
-from .search import SOLVERS
-from .vehicle import VehicleProblem, make_planning_tables, solve_gc_paused, vehicle_problem
+from .figures import plot_profile
+from ..planner.registry import SOLVERS
+from ..planner.vehicle import VehicleProblem, make_planning_tables, solve_gc_paused, vehicle_problem
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "lane_change.toml"
+DEFAULT_CONFIG = "lane_change"
+"""The shipped lane-change config (``jaxrisk.config.load_config`` takes names)."""
 DEFAULT_DEMOS_PER_MANEUVER = 30
 DEFAULT_MAX_NODES = 2_000_000
 """Search nodes a single plan may create before its cell is declared over budget (~1 GB)."""
 
 DISTRIBUTIONS = ("recognized", "uniform")
-CONTROL_LOOP_MS = 200.0
-PAPER_MS = {  # the paper's Fig. 7 (ms), H = 1..4
-    1: (2.0, 11.6, 40.1, 77.2),
-    2: (4.6, 48.4, 267.3, 991.1),
-    3: (18.1, 196.0, 2565.8, 35962.3),
-}
 
 EXTRA_START_GAP_M = 15.0
 EXTRA_START_SPAN_M = 15.0
@@ -124,35 +117,24 @@ class PlanningCase(NamedTuple):
     distribution: str
 
 
-def uniform_maneuvers(log_post: jax.Array, lib) -> jax.Array:
-    """(M, L) log posterior with every maneuver at probability 1/M, keeping the recognized clock
-    distribution within each maneuver (uniform over its clocks where it has no mass)."""
-    per_maneuver = logsumexp(log_post, axis=1, keepdims=True)
-    has_mass = jnp.isfinite(per_maneuver)
-    uniform_clock = jnp.where(lib.mask, -jnp.log(lib.length[:, None].astype(log_post.dtype)), -jnp.inf)
-    within = jnp.where(has_mass, log_post - jnp.where(has_mass, per_maneuver, 0.0), uniform_clock)
-    return within - jnp.log(float(lib.num_maneuvers))
-
-
 def planning_case(cfg: ScenarioConfig, model, scenario: Scenario | None = None,
                   distribution: str = "recognized") -> PlanningCase:
     """Jitted table builder and recognizer for ``cfg`` (compiled on first use). ``scenario`` may
     be one built for another horizon of the same agents (the world does not depend on H).
-    ``distribution``: "recognized" (the filter's posterior) or "uniform" (``uniform_maneuvers``,
-    the Conservative baseline's belief: every agent branches on all maneuvers, the worst case
-    for the search)."""
+    ``distribution``: "recognized" (the filter's posterior) or "uniform" (every maneuver at 1/M
+    with the recognized clocks, the Conservative baseline's belief: every agent branches on all
+    maneuvers, the worst case for the search)."""
     if distribution not in DISTRIBUTIONS:
         raise ValueError(f"distribution must be one of {DISTRIBUTIONS}, got {distribution!r}")
     sc = Scenario(cfg) if scenario is None else scenario
     i = cfg.intent
-    h = horizon_steps(cfg)
+    settings = RecognizerSettings.from_config(cfg)
     prior = uniform_log_prior(model.lib)
+    m = model.lib.num_maneuvers
+    target = jnp.full((m,), 1.0 / m) if distribution == "uniform" else None
 
     def one(window):
-        post = filter_step(model, prior, window, i.scheme).log_post
-        if distribution == "uniform":
-            post = uniform_maneuvers(post, model.lib)
-        return predict(model, post, window, h, i.epsilon, i.max_branches)
+        return perceive(model, settings, prior, window, fixed=True, target=target).prediction
 
     predict_all = jax.jit(jax.vmap(one))
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
@@ -305,7 +287,7 @@ def run_profile(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats: int = 10
     (``planning_case``); ``log`` receives one line per cell (None: quiet).
     """
     if planner not in SOLVERS:
-        raise ValueError(f"planner must be one of {SOLVERS}, got {planner!r}")
+        raise ValueError(f"planner must be one of {tuple(SOLVERS)}, got {planner!r}")
     if repeats < 1 or budget_s <= 0:
         raise ValueError(f"repeats must be >= 1 and budget_s > 0, got {repeats}, {budget_s}")
     base = config if isinstance(config, ScenarioConfig) else load_config(config)
@@ -339,78 +321,3 @@ def _describe(r: dict) -> str:
     return head + (f"median {r['median_ms']:.1f} ms (p95 {r['p95_ms']:.1f}; tables {r['risk_table_ms']:.1f}, "
                    f"search {r['search_ms']:.1f}), {r['nodes_expanded']:.0f} nodes expanded, "
                    f"compile {r['compile_s']:.1f} s, searches {r['statuses']}")
-
-
-def plot_profile(records: list[dict], path) -> None:
-    """Log-scale median plan time against horizon, one line per number of agents (p95 as
-    whiskers), over-budget cells as open triangles at the budget, the paper's Fig. 7 dotted,
-    and the 200 ms period of a 5 Hz loop dashed."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7.0, 4.8))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    counts = sorted({r["agents"] for r in records} | set(PAPER_MS))
-    color = {n: colors[k % len(colors)] for k, n in enumerate(counts)}
-    over_label = True
-    for n in sorted({r["agents"] for r in records}):
-        rows = sorted((r for r in records if r["agents"] == n), key=lambda r: r["horizon"])
-        ok = [r for r in rows if r["status"] == "ok"]
-        if ok:
-            h = [r["horizon"] for r in ok]
-            med = np.array([r["median_ms"] for r in ok])
-            p95 = np.array([r["p95_ms"] for r in ok])
-            ax.errorbar(h, med, yerr=[np.zeros_like(med), p95 - med], color=color[n], marker="o", capsize=3,
-                        label=f"{n} agent{'s' * (n > 1)} (jaxrisk, median; bar: p95)")
-        for r in rows:
-            if r["status"] != "ok":
-                ax.plot(r["horizon"], 1e3 * r["budget_s"], marker="^", mfc="none", color=color[n], ls="none",
-                        label="over budget (drawn at the budget)" if over_label else None)
-                over_label = False
-    for n, times in PAPER_MS.items():
-        ax.plot(range(1, len(times) + 1), times, ls=":", color=color[n], marker=".",
-                label=f"{n} agent{'s' * (n > 1)} (paper, Fig. 7)")
-    ax.axhline(CONTROL_LOOP_MS, ls="--", color="k", lw=1, label="200 ms (5 Hz loop)")
-    ax.set_yscale("log")
-    ax.set_xlabel("planning horizon H (decision steps)")
-    ax.set_ylabel("planning time per step (ms)")
-    horizons = sorted({r["horizon"] for r in records} | {1, 2, 3, 4})
-    ax.set_xticks(horizons)
-    first = next((r for r in records if r["status"] == "ok"), records[0] if records else None)
-    if first is not None:
-        ax.set_title(f"Lane change, {first['distribution']} maneuvers: risk tables + {first['planner']} per plan\n"
-                     f"({first['samples']} MC samples, \u03b5 = {first['epsilon']:g}, "
-                     f"\u0394 = {first['risk_bound']:g}, {first['decision_clocks']} clocks per step)", fontsize=9)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-
-
-def _cmd_profile(args) -> int:
-    run_profile(args.agents, args.horizons, args.repeats, args.budget_s, args.out, config=args.config,
-                planner=args.planner, demos_per_maneuver=args.demos_per_maneuver, max_nodes=args.max_nodes,
-                distribution=args.distribution)
-    print(f"wrote {Path(args.out) / 'planning_time.json'} and {Path(args.out) / 'planning_time.png'}")
-    return 0
-
-
-def add_profile_command(subparsers) -> argparse.ArgumentParser:
-    """Register ``jaxrisk profile`` on an ``argparse`` subparsers object; returns its parser."""
-    s = subparsers.add_parser("profile", help="planning time against horizon and number of agents (Fig. 7)")
-    s.add_argument("--agents", type=argtypes.positive_ints, default=(1, 2, 3, 4, 5), help="comma-separated (default 1,2,3,4,5)")
-    s.add_argument("--horizons", type=argtypes.positive_ints, default=(1, 2, 3, 4), help="comma-separated (default 1,2,3,4)")
-    s.add_argument("--repeats", type=argtypes.positive_int, default=10, help="representative states per cell (default 10)")
-    s.add_argument("--budget-s", type=argtypes.positive_float, default=60.0, help="per-cell budget for the first plan (default 60)")
-    s.add_argument("--out", required=True, help="directory for planning_time.json and planning_time.png")
-    s.add_argument("--config", default=str(DEFAULT_CONFIG), help="lane-change TOML (default configs/lane_change.toml)")
-    s.add_argument("--planner", choices=SOLVERS, default="rao_star")
-    s.add_argument("--distribution", choices=DISTRIBUTIONS, default="recognized",
-                   help="agents' belief: the recognizer's, or uniform over maneuvers (worst case for the search)")
-    s.add_argument("--demos-per-maneuver", type=argtypes.positive_int, default=DEFAULT_DEMOS_PER_MANEUVER)
-    s.add_argument("--max-nodes", type=argtypes.positive_int, default=DEFAULT_MAX_NODES, help="search-node cap of one plan (memory)")
-    s.set_defaults(func=_cmd_profile)
-    return s

@@ -1,26 +1,7 @@
-"""Chance-constrained search over finite-horizon AND-OR trees: problem interface and RAO*.
+"""RAO* (Santana, Thiebaux, Williams, AAAI 2016) on a finite-horizon AND-OR tree.
 
-This is the only host-side loop of the planner (DESIGN.md): it adds and multiplies numbers
-that the problem hands it (probabilities, costs, node risks, heuristics, all precomputed
-by jitted table builders) and does nothing else numerically.
-
-Semantics shared by every solver of this package (``rao_star``, ``solve_exact``,
-``evaluate_policy``):
-
-* A node is *terminal* iff ``is_terminal(node)`` or ``actions(node)`` is empty. Its value is
-  ``heuristic(node)`` (the terminal / horizon cost-to-go) and its execution risk ``risk(node)``.
-* Outcomes with probability 0 are dropped. The others must be finite, in (0, 1], and sum to at
-  most ``1 + PROB_SUM_TOL``; the missing mass ``m = max(0, 1 - sum p)`` is what the problem
-  pruned (e.g. epsilon-pruned agent branches). It costs nothing and counts as failure::
-
-      Q(b, a)  = cost(b, a) + sum_i p_i V(b_i)
-      er(b, a) = min(1, r(b) + (1 - r(b)) * (m + sum_i p_i er(b_i)))
-
-  so a risk bound met on the modelled branches is also met whatever the pruned branches do.
-* A policy is feasible iff ``er(root) <= risk_bound`` with no tolerance; ``risk_bound >= 1``
-  leaves the problem unconstrained. The objective is the expected cost ``V(root)``.
-* Search trees are trees: a non-terminal node key may be expanded only once (policies are
-  dicts keyed by node). Terminal keys may repeat.
+Semantics (terminal nodes, pruned mass as failure, the execution-risk recursion, feasibility)
+are those of :mod:`jaxrisk.planner.problem`.
 """
 
 from __future__ import annotations
@@ -28,221 +9,19 @@ from __future__ import annotations
 import heapq
 import math
 import time
-from collections.abc import Hashable, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import NamedTuple, Protocol
 
-PROB_SUM_TOL = 1e-9
-"""Slack allowed on the sum of outcome probabilities before it is reported as an error."""
-
-SOLVERS = ("rao_star", "exact")
-
-
-class CCProblem(Protocol):
-    """A finite-horizon chance-constrained (PO)MDP as a tree of belief nodes.
-
-    OR nodes are belief nodes (``root`` and every outcome child); choosing an action gives an
-    AND node whose children are ``outcomes(node, action)``. Every method must be a pure
-    function of its arguments (the solvers may call it more than once, in any order).
-    """
-
-    root: Hashable
-
-    def actions(self, node: Hashable) -> Sequence[Hashable]:
-        """Actions available at ``node`` in a fixed order (ties are broken by it); () => terminal."""
-        ...
-
-    def outcomes(self, node: Hashable, action: Hashable) -> Sequence[tuple[float, Hashable]]:
-        """(probability, child) pairs; probabilities sum to <= 1 (missing mass = pruned, failure)."""
-        ...
-
-    def cost(self, node: Hashable, action: Hashable) -> float:
-        """Immediate cost of ``action`` at ``node`` (finite)."""
-        ...
-
-    def risk(self, node: Hashable) -> float:
-        """r(b) in [0, 1]: probability that reaching belief ``node`` violates the constraint."""
-        ...
-
-    def heuristic(self, node: Hashable) -> float:
-        """Admissible (never over-estimating) cost-to-go; the exact value of terminal nodes."""
-        ...
-
-    def is_terminal(self, node: Hashable) -> bool:
-        """True where the horizon ends or execution stops (a node with no actions is terminal too)."""
-        ...
-
-
-class SearchResult(NamedTuple):
-    """Outcome of a chance-constrained solve (host-side Python values, not arrays).
-
-    Fields:
-      feasible:         bool, a policy with er(root) <= risk_bound was found.
-      action:           the policy's action at the root, or None (infeasible, budget exhausted,
-                        or terminal root).
-      policy:           dict node -> action over the non-terminal nodes the policy reaches with
-                        positive probability (depth-first order); {} when not feasible.
-      cost:             float, expected cost V(root) of ``policy``; math.inf when not feasible.
-      exec_risk:        float, er(root) of ``policy``; math.inf when not feasible.
-      nodes_expanded:   int, nodes whose actions and outcomes were generated.
-      node_evaluations: int, nodes whose risk and heuristic were evaluated.
-      wall_time_s:      float, wall-clock seconds of the solve.
-      status:           str, "solved", "infeasible" (no policy meets the bound, or RAO*'s
-                        pruning found none) or "budget_exhausted" (RAO* hit max_expansions).
-    """
-
-    feasible: bool
-    action: Hashable | None
-    policy: dict
-    cost: float
-    exec_risk: float
-    nodes_expanded: int
-    node_evaluations: int
-    wall_time_s: float
-    status: str
-
-
-@dataclass(frozen=True)
-class ExplicitProblem:
-    """A ``CCProblem`` given by tables (tests, fixtures, hand-built examples).
-
-    Fields:
-      root:            the root node.
-      action_table:    node -> sequence of actions (absent or empty => terminal).
-      outcome_table:   (node, action) -> sequence of (probability, child).
-      cost_table:      (node, action) -> immediate cost.
-      terminal:        nodes that are terminal even if ``action_table`` lists actions.
-      failure:         constraint-violating nodes: risk 1.
-      risk_table:      node -> r(b) for other nodes (absent => 0).
-      heuristic_table: node -> admissible cost-to-go / terminal value (absent => 0).
-    """
-
-    root: Hashable
-    action_table: Mapping[Hashable, Sequence[Hashable]]
-    outcome_table: Mapping[tuple[Hashable, Hashable], Sequence[tuple[float, Hashable]]]
-    cost_table: Mapping[tuple[Hashable, Hashable], float]
-    terminal: frozenset = frozenset()
-    failure: frozenset = frozenset()
-    risk_table: Mapping[Hashable, float] = field(default_factory=dict)
-    heuristic_table: Mapping[Hashable, float] = field(default_factory=dict)
-
-    def actions(self, node):
-        return () if node in self.terminal else tuple(self.action_table.get(node, ()))
-
-    def outcomes(self, node, action):
-        return tuple(self.outcome_table[(node, action)])
-
-    def cost(self, node, action):
-        return float(self.cost_table[(node, action)])
-
-    def risk(self, node):
-        return 1.0 if node in self.failure else float(self.risk_table.get(node, 0.0))
-
-    def heuristic(self, node):
-        return float(self.heuristic_table.get(node, 0.0))
-
-    def is_terminal(self, node):
-        return node in self.terminal or not self.action_table.get(node)
-
-
-# ----------------------------------------------------------------------------------------
-# Checked access to a problem (shared by all solvers so they read it identically).
-
-
-def check_risk_bound(risk_bound: float) -> float:
-    delta = float(risk_bound)
-    if math.isnan(delta) or delta < 0.0:
-        raise ValueError(f"risk_bound must be a number >= 0, got {risk_bound!r}")
-    return delta
-
-
-def node_risk(problem: CCProblem, node: Hashable) -> float:
-    r = float(problem.risk(node))
-    if not 0.0 <= r <= 1.0:  # also rejects NaN
-        raise ValueError(f"risk({node!r}) = {r!r} is not a probability in [0, 1]")
-    return r
-
-
-def node_heuristic(problem: CCProblem, node: Hashable) -> float:
-    h = float(problem.heuristic(node))
-    if not math.isfinite(h):
-        raise ValueError(f"heuristic({node!r}) = {h!r} is not finite")
-    return h
-
-
-def action_cost(problem: CCProblem, node: Hashable, action: Hashable) -> float:
-    c = float(problem.cost(node, action))
-    if not math.isfinite(c):
-        raise ValueError(f"cost({node!r}, {action!r}) = {c!r} is not finite")
-    return c
-
-
-def checked_outcomes(
-    problem: CCProblem, node: Hashable, action: Hashable
-) -> tuple[list[float], list[Hashable], float]:
-    """(probabilities, children, missing mass) of (node, action), zero-probability outcomes dropped."""
-    probs, children = [], []
-    for p, child in problem.outcomes(node, action):
-        p = float(p)
-        if not 0.0 <= p <= 1.0:
-            raise ValueError(f"outcome probability {p!r} of ({node!r}, {action!r}) -> {child!r} is not in [0, 1]")
-        if p > 0.0:
-            probs.append(p)
-            children.append(child)
-    total = sum(probs)
-    if total > 1.0 + PROB_SUM_TOL:
-        raise ValueError(f"outcome probabilities of ({node!r}, {action!r}) sum to {total!r} > 1")
-    return probs, children, max(0.0, 1.0 - total)
-
-
-def combine_risk(r: float, missing: float, weighted_child_risk: float) -> float:
-    """er(b, a) from r(b), the pruned mass and sum_i p_i er(b_i); clipped to a probability."""
-    return min(1.0, r + (1.0 - r) * (missing + weighted_child_risk))
-
-
-class TreeGuard:
-    """Rejects a non-terminal node key expanded twice: the policy dict could not tell them apart."""
-
-    def __init__(self):
-        self._seen = set()
-
-    def expanding(self, key: Hashable) -> None:
-        if key in self._seen:
-            raise ValueError(f"node {key!r} is reached by two paths; the problem must be a tree")
-        self._seen.add(key)
-
-
-def evaluate_policy(problem: CCProblem, policy: Mapping[Hashable, Hashable]) -> tuple[float, float]:
-    """(expected cost, execution risk) of ``policy`` from ``problem.root``.
-
-    Raises ValueError when the policy leaves a reachable non-terminal node without an action.
-    """
-
-    def walk(node):
-        r = node_risk(problem, node)
-        if problem.is_terminal(node) or not problem.actions(node):
-            return node_heuristic(problem, node), r
-        if node not in policy:
-            raise ValueError(f"policy has no action for reachable non-terminal node {node!r}")
-        action = policy[node]
-        probs, children, missing = checked_outcomes(problem, node, action)
-        cost, weighted = action_cost(problem, node, action), 0.0
-        for p, child in zip(probs, children):
-            child_cost, child_risk = walk(child)
-            cost += p * child_cost
-            weighted += p * child_risk
-        return cost, combine_risk(r, missing, weighted)
-
-    return walk(problem.root)
-
-
-def failed_result(status: str, expanded: int, evaluations: int, t0: float) -> SearchResult:
-    return SearchResult(False, None, {}, math.inf, math.inf, expanded, evaluations,
-                        time.perf_counter() - t0, status)
-
-
-# ----------------------------------------------------------------------------------------
-# RAO* (Santana, Thiebaux, Williams, AAAI 2016) on a tree.
+from .problem import (
+    CCProblem,
+    SearchResult,
+    TreeGuard,
+    action_cost,
+    check_risk_bound,
+    checked_outcomes,
+    combine_risk,
+    failed_result,
+    node_heuristic,
+    node_risk,
+)
 
 
 class _Node:
@@ -494,14 +273,3 @@ def rao_star(problem: CCProblem, risk_bound: float, *, max_expansions: int = 100
     return SearchResult(True, root.best.action if root.best is not None else None, search.policy(),
                         root.value, root.er, search.expansions, search.evaluations,
                         time.perf_counter() - t0, "solved")
-
-
-def solve(problem: CCProblem, risk_bound: float, solver: str = "rao_star", **options) -> SearchResult:
-    """Dispatch to a solver by name: "rao_star" (``rao_star``) or "exact" (``solve_exact``)."""
-    if solver == "rao_star":
-        return rao_star(problem, risk_bound, **options)
-    if solver == "exact":
-        from jaxrisk.planner.exact import solve_exact  # exact.py imports this module
-
-        return solve_exact(problem, risk_bound, **options)
-    raise ValueError(f"unknown solver {solver!r}; expected one of {SOLVERS}")

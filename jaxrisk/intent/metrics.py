@@ -1,0 +1,135 @@
+"""Scores of the recognizer and predictor against true maneuvers and futures.
+
+Definitions shared by ``intent.json``, refinement and the real-data evaluation: ADE/FDE of the
+probability-weighted mixture mean, NLL per position under the mixture renormalised over the
+kept branches, Brier score (sum over maneuvers of (p_M - 1[M true])^2), constant-velocity
+errors from the last two observed points.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import logsumexp
+
+from . import predict as pr
+from .filter import IntentModel, window_posterior
+from .windows import Windows
+
+EVAL_CHUNK = 256
+"""Windows per ``lax.map`` batch of :func:`window_outcomes`."""
+
+
+def pair_metrics(pred: pr.Prediction, window, future, key, k_samples: int):
+    """Errors of one prediction against the true future (h, 2).
+
+    Returns (err_mean (h,), err_samples (k, h), nll (h,), err_cv (h,)).
+    """
+    weight = pred.prob / jnp.sum(pred.prob)
+    mean = jnp.einsum("s,sha->ha", weight, pred.mean)
+    err_mean = jnp.linalg.norm(mean - future, axis=-1)
+    samples = pr.sample_trajectories(key, pred, k_samples)
+    err_samples = jnp.linalg.norm(samples - future, axis=-1)
+    resid = future[None] - pred.mean                                       # (S, h, 2)
+    z = jax.scipy.linalg.solve_triangular(pred.chol, resid[..., None], lower=True)[..., 0]
+    logdet = jnp.sum(jnp.log(jnp.diagonal(pred.chol, axis1=-2, axis2=-1)), -1)
+    logpdf = -0.5 * jnp.sum(z * z, -1) - logdet - jnp.log(2.0 * jnp.pi)
+    logw = jnp.where(weight > 0, jnp.log(jnp.where(weight > 0, weight, 1.0)), -jnp.inf)
+    nll = -jax.nn.logsumexp(logw[:, None] + logpdf, axis=0)
+    velocity = window[-1] - window[-2]
+    steps = jnp.arange(1, future.shape[0] + 1, dtype=future.dtype)[:, None]
+    err_cv = jnp.linalg.norm(window[-1] + steps * velocity - future, axis=-1)
+    return err_mean, err_samples, nll, err_cv
+
+
+class Outcomes(NamedTuple):
+    """The recognizer's result on N windows (``window_outcomes``).
+
+    Fields:
+      log_probs: (N, M) float32, log p(M | window).
+      err_mean:  (N, h) float32, distance (m) of the mixture mean from the true position.
+      nll:       (N, h) float32, -log p(true position) under the (renormalised) mixture.
+      err_cv:    (N, h) float32, distance of the constant-velocity extrapolation.
+    """
+
+    log_probs: jax.Array
+    err_mean: jax.Array
+    nll: jax.Array
+    err_cv: jax.Array
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "scheme", "max_branches", "cov_mode"))
+def _outcomes(model: IntentModel, obs, future, horizon: int, scheme: str, eps: float,
+              max_branches: int, cov_mode: str) -> Outcomes:
+    key = jax.random.PRNGKey(0)  # _pair_metrics also draws samples; they are not used here
+
+    def one(o, f):
+        log_post = window_posterior(model, o, scheme)
+        pred = pr.predict(model, log_post, o, horizon, eps, max_branches, cov_mode)
+        err_mean, _, nll, err_cv = pair_metrics(pred, o, f, key, 1)
+        return Outcomes(logsumexp(log_post, axis=-1), err_mean, nll, err_cv)
+
+    return jax.lax.map(lambda x: one(*x), (obs, future), batch_size=EVAL_CHUNK)
+
+
+def window_outcomes(model: IntentModel, windows: Windows, *, scheme: str = "window",
+                    eps: float = 1e-4, max_branches: int = 32,
+                    cov_mode: str = "displacement") -> Outcomes:
+    """Run the recognizer (posterior, pruned hybrid prediction) on every window."""
+    dtype = model.lib.mean.dtype
+    return _outcomes(model, jnp.asarray(windows.obs, dtype), jnp.asarray(windows.future, dtype),
+                     windows.horizon, scheme, eps, max_branches, cov_mode)
+
+
+def classification_summary(probs, label, log_probs=None) -> dict:
+    """accuracy, Brier (sum over maneuvers of (p_M - 1[M true])^2) and, given log_probs,
+    maneuver NLL (-log p(M true)), means over windows; probs (N, M), label (N,)."""
+    probs, label = np.asarray(probs, np.float64), np.asarray(label)
+    onehot = np.eye(probs.shape[1])[label]
+    out = {"accuracy": float(np.mean(probs.argmax(1) == label)),
+           "brier": float(np.mean(np.sum((probs - onehot) ** 2, axis=1))),
+           "windows": int(len(label))}
+    if log_probs is not None:
+        lp = np.asarray(log_probs, np.float64)[np.arange(len(label)), label]
+        out["maneuver_nll"] = float(-lp.mean())
+    return out
+
+
+def summarize_outcomes(out: Outcomes, windows: Windows, select=None) -> dict:
+    """Metrics over the windows (``select``: optional bool mask or indices).
+
+    Classification metrics over all selected windows. Future metrics over the selected
+    windows with at least one observed future step (``with_future``): ADE, NLL and CV ADE
+    average each window's observed steps, then the windows; FDE and CV FDE are the errors
+    at step h of the windows whose whole horizon is observed (``complete``; None if none).
+    """
+    idx = np.arange(len(windows.label)) if select is None else np.asarray(select)
+    if idx.dtype == bool:
+        idx = np.flatnonzero(idx)
+    if idx.size == 0:
+        raise ValueError("no window selected")
+    log_probs = np.asarray(out.log_probs, np.float64)[idx]
+    res = classification_summary(np.exp(log_probs), windows.label[idx], log_probs)
+    mask = np.asarray(windows.future_mask[idx])
+    has, full = mask.any(axis=1), mask.all(axis=1)
+    res.update(with_future=int(has.sum()), complete=int(full.sum()))
+    if has.any():
+        err, nll, cv = (np.asarray(x, np.float64)[idx] for x in (out.err_mean, out.nll,
+                                                                  out.err_cv))
+        per_window = lambda x: (np.sum(x * mask, 1)[has] / mask.sum(1)[has]).mean()
+        res.update(ade_m=float(per_window(err)), nll=float(per_window(nll)),
+                   cv_ade_m=float(per_window(cv)))
+        res.update(fde_m=float(err[full, -1].mean()) if full.any() else None,
+                   cv_fde_m=float(cv[full, -1].mean()) if full.any() else None)
+    return res
+
+
+def check_finite_outcomes(out: Outcomes, what: str) -> None:
+    """Raise FloatingPointError when any metric input is NaN (log_probs may be -inf)."""
+    for name, x in out._asdict().items():
+        if np.isnan(np.asarray(x)).any():
+            raise FloatingPointError(f"{what}: {name} contains NaN")

@@ -1,0 +1,86 @@
+"""The string options of configs, functions and the command line, each defined once.
+
+``StrEnum`` members compare and hash equal to their values, so ``Scheme.WINDOW == "window"``
+and a config, a jit static argument or a JSON file may carry either.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class Option(StrEnum):
+    """A string option; its repr is its value's, so messages read ``'window'``."""
+
+    def __repr__(self) -> str:
+        return repr(self.value)
+
+
+class ScenarioKind(Option):
+    LEFT_TURN = "left_turn"
+    LANE_CHANGE = "lane_change"
+
+
+class Scheme(Option):
+    """Mode-filter schemes (:mod:`jaxrisk.intent.filter`)."""
+
+    WINDOW = "window"
+    RECURSIVE = "recursive"
+    PAPER = "paper"
+
+
+class TubeFrame(Option):
+    """Tube coordinates: relative to the start point, or the deviation from cruising."""
+
+    START = "start"
+    CRUISE = "cruise"
+
+
+class TrackFrame(Option):
+    """Coordinates of a recorded tracks CSV: world x/y, or along-road / lateral offset."""
+
+    WORLD = "world"
+    ROAD = "road"
+
+
+class CovSource(Option):
+    """Covariances of the likelihood and the prediction: per-window-point displacement
+    covariances, or the paper's per-clock marginals."""
+
+    DISPLACEMENT = "displacement"
+    MARGINAL = "marginal"
+
+
+class ShortRule(Option):
+    """Likelihood of clocks with fewer than w predecessors (:mod:`jaxrisk.intent.likelihood`)."""
+
+    EXTRAPOLATE = "extrapolate"
+    EXCLUDE = "exclude"
+    CLAMP = "clamp"
+
+
+class Reference(Option):
+    """The DTW reference demonstration of a tube (:mod:`jaxrisk.intent.tubes`)."""
+
+    MEDOID = "medoid"
+    FIRST = "first"
+    LONGEST = "longest"
+
+
+class SolverName(Option):
+    """The CC-(PO)MDP solvers; :data:`jaxrisk.planner.registry.SOLVERS` maps each to its function."""
+
+    RAO_STAR = "rao_star"
+    EXACT = "exact"
+
+
+def values(enum: type[StrEnum]) -> tuple[str, ...]:
+    return tuple(m.value for m in enum)
+
+
+def parse(enum: type[StrEnum], value, what: str) -> StrEnum:
+    """``enum(value)``, or a ValueError naming ``what`` and the allowed values."""
+    try:
+        return enum(value)
+    except ValueError:
+        raise ValueError(f"{what} = {value!r} must be one of {values(enum)}") from None
