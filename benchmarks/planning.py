@@ -2,7 +2,7 @@
 
 A plan is what the closed loop does per control period after recognition: the jitted planning
 tables (ego rollouts + Monte Carlo risk tables, warm), one ``jax.device_get`` into a
-``VehicleProblem``, and ``rao_star`` (``jaxrisk.planner.profile.plan_timed``). States are
+``VehicleProblem``, and ``rao_star`` (``jaxrisk.experiments.profile.plan_timed``). States are
 ``profile.representative_states`` (trials reset with seeds 0..R-1, advanced 2..11 control
 periods), each agent's belief its recognized distribution over the three lane maneuvers,
 epsilon = intent.epsilon of configs/lane_change.toml. Compile time (first recognizer and table
@@ -60,12 +60,12 @@ def main():
         runs = [profile.plan_timed(case, s, p) for s, p in zip(states, preds)]
         row = {"compile_s": compile_s}
         for key in ("risk_table_ms", "host_tables_ms", "search_ms", "total_ms"):
-            values = [r[key] for r in runs]
+            values = [getattr(r, key) for r in runs]
             row[key] = {"median": statistics.median(values), "p95": float(np.percentile(values, 95)),
                         "max": max(values)}
-        nodes = [r["nodes_expanded"] for r in runs]
+        nodes = [r.nodes_expanded for r in runs]
         row["nodes_expanded"] = {"median": statistics.median(nodes), "max": max(nodes)}
-        row["statuses"] = {s: sum(r["status"] == s for r in runs) for s in sorted({r["status"] for r in runs})}
+        row["statuses"] = {s: sum(r.status == s for r in runs) for s in sorted({r.status for r in runs})}
         row["target_total_median_ms"] = TARGET_MS.get(horizon)
         out["horizons"][str(horizon)] = row
         t = row["total_ms"]

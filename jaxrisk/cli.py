@@ -175,7 +175,7 @@ def _cmd_intent(args) -> int:
     result = evaluate(cfg, cov_source=args.likelihood_cov, seed=args.seed, lib=lib, source=source)
     path = Path(args.out) / "intent.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2))
+    path.write_text(json.dumps(result.to_json(), indent=2))
     print(summary_line(result) + f" -> {path}")
     return 0
 

@@ -45,7 +45,7 @@ from ..intent import tubes
 from ..intent.from_config import fit_library, horizon_periods
 from ..intent.metrics import pair_metrics
 from ..world import demos as world_demos
-from ..world.scenario import Scenario
+from .results import IntentEvaluation
 
 POOL_PER_MANEUVER = 10
 PAPER_STEPS = 25
@@ -58,42 +58,15 @@ END_SAMPLES = 16
 
 
 def heldout_tracks(cfg: ScenarioConfig, seed: int, per_maneuver: int, extra_steps: int):
-    """Demonstrations of ``generate_demonstrations(cfg, seed, per_maneuver)``, continued.
+    """Demonstrations of ``generate_demonstrations(cfg, seed, per_maneuver)``, continued
+    (:func:`jaxrisk.world.demos.demonstration_rollouts`).
 
     Returns (tracks (N, w - 1 + T + extra_steps, 2) float32: the w - 1 history points before
     t = 0, then the demonstration's rollout not truncated at its end; lengths (N,);
-    maneuver (N,)). The rollout repeats the demonstration generator's draws, and is checked
-    against its output so that the two can never drift apart silently.
+    maneuver (N,)).
     """
-    demos = world_demos.generate_demonstrations(cfg, seed, per_maneuver)
-    sc = Scenario(cfg)
-    w = cfg.intent.window
-    steps = demos.positions.shape[1] + extra_steps
-    probs = jnp.asarray(cfg.agents.maneuver_probs)
-    base = jax.random.PRNGKey(seed)
-    tracks = []
-    for m in range(len(cfg.agents.maneuvers)):
-        slot = world_demos._demo_slot(cfg, m)
-
-        def run(i, m=m, slot=slot):
-            k_reset, k_man = jax.random.split(jax.random.fold_in(jax.random.fold_in(base, m), i))
-            others = jax.random.choice(k_man, len(sc.maneuvers), (sc.n_agents,), p=probs)
-            state = sc.reset(k_reset, maneuver=others.at[slot].set(m))
-            def body(st, _):
-                st = sc.advance(st, 0)  # the ego keeps still, as in the demonstrations
-                return st, sc.positions(st)[1 + slot]
-
-            _, pos = jax.lax.scan(body, state, None, length=steps - 1)
-            return jnp.concatenate([state.history[1 + slot], pos])
-
-        tracks.append(np.asarray(jax.jit(jax.vmap(run))(jnp.arange(per_maneuver))))
-    tracks = np.concatenate(tracks)
-    for n in range(len(tracks)):
-        own = tracks[n, w - 1: w - 1 + demos.lengths[n]]
-        if not np.allclose(own, demos.positions[n, : demos.lengths[n]], atol=1e-4):
-            raise RuntimeError("held-out rollouts no longer reproduce generate_demonstrations; "
-                               "update heldout_tracks to the generator's draws")
-    return tracks.astype(np.float32), demos.lengths, demos.maneuver
+    demos, tracks = world_demos.demonstration_rollouts(cfg, seed, per_maneuver, extra_steps)
+    return tracks, demos.lengths, demos.maneuver
 
 
 @functools.partial(jax.jit, static_argnames=("num_steps", "scheme", "horizon", "max_branches",
@@ -196,7 +169,7 @@ def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, l
 
 def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolate",
              cov_source: str = "displacement", seed: int = 0,
-             lib: tubes.TubeLibrary | None = None, source: str = "demonstrations") -> dict:
+             lib: tubes.TubeLibrary | None = None, source: str = "demonstrations") -> IntentEvaluation:
     """The ``intent.json`` payload for one scenario (module docstring).
 
     successors: None (``cfg.intent.successors``) or anything :func:`make_transitions` takes;
@@ -228,11 +201,11 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
         s: {k: schemes[s][k] for k in ("accuracy", "ade_m", "fde_m", "nll", "brier")}
         for s in flt.SCHEMES}
     heldout["fde_reduction_vs_cv"] = 1.0 - heldout["fde_m"] / heldout["cv_fde_m"]
-    return {
-        "scenario": cfg.name,
-        "paper_protocol": paper,
-        "heldout_protocol": heldout,
-        "settings": {
+    return IntentEvaluation(
+        scenario=cfg.name,
+        paper_protocol=paper,
+        heldout_protocol=heldout,
+        settings={
             "library": source, "maneuvers": list(lib.names), "tube_lengths": np.asarray(lib.length).tolist(),
             "demos_per_maneuver": e.demos_per_maneuver, "demo_seed": e.demo_seed,
             "heldout_seed": e.heldout_seed, "window": i.window, "horizon_steps": h,
@@ -246,11 +219,11 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
             "paper_pool_per_maneuver": POOL_PER_MANEUVER, "paper_steps": PAPER_STEPS,
             "paper_end_samples": END_SAMPLES, "k_samples": K_SAMPLES,
             "wall_s": round(time.perf_counter() - t0, 2)},
-    }
+    )
 
 
-def summary_line(result: dict) -> str:
-    p, hd = result["paper_protocol"], result["heldout_protocol"]
-    return (f"{result['scenario']}: paper protocol accuracy {p['accuracy']:.4f}, end error "
+def summary_line(result: IntentEvaluation) -> str:
+    p, hd = result.paper_protocol, result.heldout_protocol
+    return (f"{result.scenario}: paper protocol accuracy {p['accuracy']:.4f}, end error "
             f"{p['end_displacement_error_m']:.2f} m; held-out accuracy {hd['accuracy']:.4f}, "
             f"FDE {hd['fde_m']:.2f} m (CV {hd['cv_fde_m']:.2f} m)")

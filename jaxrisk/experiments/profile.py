@@ -57,6 +57,7 @@ from ..risk.montecarlo import agent_branch_draws
 from ..world.demos import generate_demonstrations
 from ..world.scenario import Scenario
 from .figures import plot_profile
+from .results import ProfileRecord
 from ..planner.registry import SOLVERS
 from ..planner.vehicle import VehicleProblem, make_planning_tables, solve_gc_paused, vehicle_problem
 
@@ -196,10 +197,24 @@ def plan_timed(case: PlanningCase, state, pred, *, solver: str = "rao_star", dea
     options = {"max_expansions": cfg.planner.max_expansions} if solver == "rao_star" else {}
     result = solve_gc_paused(problem, cfg.planner.risk_bound, solver, **options)
     t3 = time.perf_counter()
-    return {"total_ms": 1e3 * (t3 - t0), "risk_table_ms": 1e3 * (t1 - t0), "host_tables_ms": 1e3 * (t2 - t1),
-            "search_ms": 1e3 * (t3 - t2), "nodes_expanded": result.nodes_expanded,
-            "node_evaluations": result.node_evaluations, "status": result.status, "action": result.action,
-            "exec_risk": result.exec_risk, "pruned_mass": problem.pruned_mass}
+    return PlanTiming(1e3 * (t3 - t0), 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), result.nodes_expanded,
+                      result.node_evaluations, result.status, result.action, result.exec_risk, problem.pruned_mass)
+
+
+class PlanTiming(NamedTuple):
+    """One timed plan (``plan_timed``): wall times in ms of the whole plan, the risk tables, the
+    host-side tables and the search; the search's statistics and result."""
+
+    total_ms: float
+    risk_table_ms: float
+    host_tables_ms: float
+    search_ms: float
+    nodes_expanded: int
+    node_evaluations: int
+    status: str
+    action: int | None
+    exec_risk: float
+    pruned_mass: float
 
 
 def _quantiles(values) -> tuple[float, float]:
@@ -212,32 +227,22 @@ def machine() -> dict:
 
 
 def profile_cell(case: PlanningCase, states, budget_s: float, *, solver: str = "rao_star",
-                 max_nodes: int = DEFAULT_MAX_NODES) -> dict:
-    """Compile, then plan once from each of ``states`` (``representative_states``); one record.
-
-    Record fields: agents, horizon, planner, status ("ok" | "over_budget"), reason (over budget
-    only), repeats (plans timed), median_ms / p95_ms (whole plan), risk_table_ms /
-    risk_table_p95_ms, host_tables_ms (device_get + VehicleProblem), search_ms / search_p95_ms,
-    nodes_expanded (median) / nodes_expanded_max, node_evaluations (median), statuses (search
-    outcome counts), recognize_ms (not part of the plan), compile_s (first recognizer and
-    table-builder call), max_pruned_mass, and the cell's sizes (ego_sequences = A^H,
-    prefix_codes = M^H, samples, max_branches, epsilon, risk_bound, ...).
-    """
+                 max_nodes: int = DEFAULT_MAX_NODES) -> ProfileRecord:
+    """Compile, then plan once from each of ``states`` (``representative_states``); one record
+    (fields: :class:`jaxrisk.experiments.results.ProfileRecord`)."""
     cfg = case.cfg
-    record = {"agents": cfg.agents.count, "horizon": cfg.planner.horizon, "planner": solver,
-              "distribution": case.distribution,
-              "decision_clocks": cfg.planner.decision_clocks, "prediction_horizon_s": cfg.intent.horizon_s,
-              "epsilon": cfg.intent.epsilon, "risk_bound": cfg.planner.risk_bound, "samples": cfg.risk.samples,
-              "max_branches": cfg.intent.max_branches, "ego_sequences": len(cfg.ego.actions) ** cfg.planner.horizon,
-              "prefix_codes": len(cfg.agents.maneuvers) ** cfg.planner.horizon}
+    sizes = dict(agents=cfg.agents.count, horizon=cfg.planner.horizon, planner=solver, distribution=case.distribution,
+                 decision_clocks=cfg.planner.decision_clocks, prediction_horizon_s=cfg.intent.horizon_s,
+                 epsilon=cfg.intent.epsilon, risk_bound=cfg.planner.risk_bound, samples=cfg.risk.samples,
+                 max_branches=cfg.intent.max_branches, ego_sequences=len(cfg.ego.actions) ** cfg.planner.horizon,
+                 prefix_codes=len(cfg.agents.maneuvers) ** cfg.planner.horizon)
+    over = lambda reason: ProfileRecord(**sizes, status="over_budget", reason=reason, repeats=0)
     t0 = time.perf_counter()
     try:
         jax.block_until_ready(case.build(states[0], case.predict(states[0].history[1:]), case.draws))
     except (MemoryError, jax.errors.JaxRuntimeError) as exc:  # e.g. tables too large to allocate
-        record.update(status="over_budget", reason=f"risk tables failed: {type(exc).__name__}: {exc}"[:300],
-                      repeats=0)
-        return record
-    record["compile_s"] = time.perf_counter() - t0
+        return over(f"risk tables failed: {type(exc).__name__}: {exc}"[:300])
+    compile_s = time.perf_counter() - t0
     runs, recognize_ms = [], []
     for i, state in enumerate(states):
         t1 = time.perf_counter()
@@ -248,26 +253,23 @@ def profile_cell(case: PlanningCase, states, budget_s: float, *, solver: str = "
         try:
             run = plan_timed(case, state, pred, solver=solver, deadline=deadline, max_nodes=max_nodes)
         except _OverBudget as exc:
-            record.update(status="over_budget", reason=exc.reason, repeats=0)
-            return record
-        if i == 0 and run["total_ms"] > 1e3 * budget_s:
-            record.update(status="over_budget", reason="first plan took longer than the per-cell budget",
-                          repeats=0)
-            return record
+            return over(exc.reason)
+        if i == 0 and run.total_ms > 1e3 * budget_s:
+            return over("first plan took longer than the per-cell budget")
         runs.append(run)
-    column = lambda key: [r[key] for r in runs]
-    record["median_ms"], record["p95_ms"] = _quantiles(column("total_ms"))
-    record["risk_table_ms"], record["risk_table_p95_ms"] = _quantiles(column("risk_table_ms"))
-    record["host_tables_ms"] = float(statistics.median(column("host_tables_ms")))
-    record["search_ms"], record["search_p95_ms"] = _quantiles(column("search_ms"))
-    record["nodes_expanded"] = float(statistics.median(column("nodes_expanded")))
-    record["nodes_expanded_max"] = int(max(column("nodes_expanded")))
-    record["node_evaluations"] = float(statistics.median(column("node_evaluations")))
-    record["statuses"] = {s: column("status").count(s) for s in sorted(set(column("status")))}
-    record["max_pruned_mass"] = float(max(column("pruned_mass")))
-    record["recognize_ms"] = float(statistics.median(recognize_ms))
-    record.update(status="ok", repeats=len(runs))
-    return record
+    column = lambda key: [getattr(r, key) for r in runs]
+    median_ms, p95_ms = _quantiles(column("total_ms"))
+    risk_table_ms, risk_table_p95_ms = _quantiles(column("risk_table_ms"))
+    search_ms, search_p95_ms = _quantiles(column("search_ms"))
+    return ProfileRecord(
+        **sizes, status="ok", repeats=len(runs), compile_s=compile_s, median_ms=median_ms, p95_ms=p95_ms,
+        risk_table_ms=risk_table_ms, risk_table_p95_ms=risk_table_p95_ms,
+        host_tables_ms=float(statistics.median(column("host_tables_ms"))), search_ms=search_ms,
+        search_p95_ms=search_p95_ms, nodes_expanded=float(statistics.median(column("nodes_expanded"))),
+        nodes_expanded_max=int(max(column("nodes_expanded"))),
+        node_evaluations=float(statistics.median(column("node_evaluations"))),
+        statuses={s: column("status").count(s) for s in sorted(set(column("status")))},
+        max_pruned_mass=float(max(column("pruned_mass"))), recognize_ms=float(statistics.median(recognize_ms)))
 
 
 def fit_intent_model(base: ScenarioConfig, demos_per_maneuver: int = DEFAULT_DEMOS_PER_MANEUVER):
@@ -279,7 +281,7 @@ def fit_intent_model(base: ScenarioConfig, demos_per_maneuver: int = DEFAULT_DEM
 def run_profile(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats: int = 10, budget_s: float = 60.0,
                 out_dir=None, *, config=DEFAULT_CONFIG, planner: str = "rao_star",
                 demos_per_maneuver: int = DEFAULT_DEMOS_PER_MANEUVER, max_nodes: int = DEFAULT_MAX_NODES,
-                distribution: str = "recognized", log=print) -> list[dict]:
+                distribution: str = "recognized", log=print) -> list[ProfileRecord]:
     """Profile every (agents, horizon) cell; write ``planning_time.json`` and ``.png`` to out_dir.
 
     Returns the records (``profile_cell``), in (agents, horizon) order. ``config`` is a
@@ -301,23 +303,23 @@ def run_profile(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats: int = 10
         for horizon in horizons:
             case = planning_case(profile_config(base, n, horizon), model, scenario, distribution)
             record = profile_cell(case, states, budget_s, solver=planner, max_nodes=max_nodes)
-            record["budget_s"] = budget_s
-            record["machine"] = machine()
+            record = dataclasses.replace(record, budget_s=budget_s, machine=machine())
             records.append(record)
             if log is not None:
                 log(_describe(record))
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "planning_time.json").write_text(json.dumps(records, indent=2))
-        plot_profile(records, out / "planning_time.png")
+        payload = [r.to_json() for r in records]
+        (out / "planning_time.json").write_text(json.dumps(payload, indent=2))
+        plot_profile(payload, out / "planning_time.png")
     return records
 
 
-def _describe(r: dict) -> str:
-    head = f"agents {r['agents']} H {r['horizon']} {r['planner']}: "
-    if r["status"] != "ok":
-        return head + f"over budget ({r['reason']})"
-    return head + (f"median {r['median_ms']:.1f} ms (p95 {r['p95_ms']:.1f}; tables {r['risk_table_ms']:.1f}, "
-                   f"search {r['search_ms']:.1f}), {r['nodes_expanded']:.0f} nodes expanded, "
-                   f"compile {r['compile_s']:.1f} s, searches {r['statuses']}")
+def _describe(r: ProfileRecord) -> str:
+    head = f"agents {r.agents} H {r.horizon} {r.planner}: "
+    if r.status != "ok":
+        return head + f"over budget ({r.reason})"
+    return head + (f"median {r.median_ms:.1f} ms (p95 {r.p95_ms:.1f}; tables {r.risk_table_ms:.1f}, "
+                   f"search {r.search_ms:.1f}), {r.nodes_expanded:.0f} nodes expanded, "
+                   f"compile {r.compile_s:.1f} s, searches {r.statuses}")

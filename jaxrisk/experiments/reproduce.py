@@ -72,7 +72,7 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
         (out / name).mkdir(exist_ok=True)
         lib = fit_library(cfg, demos)
         intent = evaluate(cfg, lib=lib)
-        (out / name / "intent.json").write_text(json.dumps(intent, indent=2))
+        (out / name / "intent.json").write_text(json.dumps(intent.to_json(), indent=2))
         print(summary_line(intent), flush=True)
         timings[f"{name}_intent"] = time.perf_counter() - t0
 

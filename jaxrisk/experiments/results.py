@@ -189,3 +189,62 @@ class TrialRecords:
     @property
     def trials(self) -> int:
         return int(self.outcome.shape[0])
+
+
+@dataclass(frozen=True)
+class ProfileRecord(JsonRecord):
+    """One cell (agents, H) of the planning-time profile (``planning_time.json``; Fig. 7).
+
+    The cell's sizes; status "ok" or "over_budget" (then ``reason`` says why and no timing is
+    set); times in ms over the repeats (median and p95) of the whole plan, the risk tables, the
+    host-side tables (device_get + VehicleProblem) and the search; nodes expanded (median, max)
+    and evaluated (median); statuses (search outcome counts); recognize_ms (not part of the
+    plan); compile_s (first recognizer and table-builder call). Fields that a cell does not
+    have are left out of the JSON.
+    """
+
+    agents: int
+    horizon: int
+    planner: str
+    distribution: str
+    decision_clocks: int
+    prediction_horizon_s: float
+    epsilon: float
+    risk_bound: float
+    samples: int
+    max_branches: int
+    ego_sequences: int
+    prefix_codes: int
+    status: str = "ok"
+    reason: str | None = None
+    repeats: int = 0
+    compile_s: float | None = None
+    median_ms: float | None = None
+    p95_ms: float | None = None
+    risk_table_ms: float | None = None
+    risk_table_p95_ms: float | None = None
+    host_tables_ms: float | None = None
+    search_ms: float | None = None
+    search_p95_ms: float | None = None
+    nodes_expanded: float | None = None
+    nodes_expanded_max: int | None = None
+    node_evaluations: float | None = None
+    statuses: dict | None = None
+    max_pruned_mass: float | None = None
+    recognize_ms: float | None = None
+    budget_s: float | None = None
+    machine: dict | None = None
+
+    def to_json(self) -> dict:
+        return {k: v for k, v in to_jsonable(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
+class IntentEvaluation(JsonRecord):
+    """``intent.json``: the paper protocol and the held-out protocol of one scenario
+    (definitions: :mod:`jaxrisk.experiments.intent_eval`), and the settings they ran with."""
+
+    scenario: str
+    paper_protocol: dict
+    heldout_protocol: dict
+    settings: dict

@@ -67,10 +67,12 @@ def _demo_slot(cfg: ScenarioConfig, maneuver: int) -> int:
     raise ValueError(f"no agent lane in {cfg.name} admits maneuver {cfg.agents.maneuvers[maneuver]}")
 
 
-def _rollout_fn(sc: Scenario, maneuver: int, slot: int):
-    """Jitted: key -> (positions (T_max, 2), length ()) of agent ``slot`` doing ``maneuver``."""
+def _rollout_fn(sc: Scenario, maneuver: int, slot: int, steps: int):
+    """Jitted: keys (N,) -> (history (N, W, 2): agent ``slot``'s observation window at t = 0,
+    newest point its start; positions (N, steps, 2) from t = 0, not truncated; length (N,): the
+    points until its ``maneuver`` is complete). Key n draws the other agents' maneuvers and
+    the reset from ``split(keys[n])``."""
     n = sc.n_agents
-    t_max = sc.max_steps
 
     def run(key):
         k_reset, k_man = jax.random.split(key)
@@ -84,12 +86,11 @@ def _rollout_fn(sc: Scenario, maneuver: int, slot: int):
             return st, (sc.positions(st)[1 + slot], st.kin.s[1 + slot])
 
         state0 = state
-        _, (pos, s) = jax.lax.scan(body, state, None, length=t_max - 1)
+        _, (pos, s) = jax.lax.scan(body, state, None, length=steps - 1)
         start = sc.positions(state0)[1 + slot]
         pos = jnp.concatenate([start[None], pos])
         s = jnp.concatenate([state0.kin.s[1 + slot][None], s])
         style = jax.tree.map(lambda x: x[1 + slot], state0.style)
-        steps = jnp.arange(t_max)
         if sc.kind == "left_turn":
             g = sc.cfg.left_turn
             # Both maneuvers end once the agent is past the far stop line.
@@ -97,11 +98,15 @@ def _rollout_fn(sc: Scenario, maneuver: int, slot: int):
             end = jnp.argmax(s >= start_dist + g.stop_line_m)
         else:
             end = jnp.round((style.onset_s + style.lc_duration_s + 1.0) / sc.dt).astype(jnp.int32)
-        length = jnp.clip(end + 1, 2, t_max)
-        pos = jnp.where((steps < length)[:, None], pos, pos[length - 1])
-        return pos, length
+        length = jnp.clip(end + 1, 2, sc.max_steps)
+        return state0.history[1 + slot], pos, length
 
     return jax.jit(jax.vmap(run))
+
+
+def _keys(seed: int, m: int, per_maneuver: int):
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, m), i))(jnp.arange(per_maneuver))
 
 
 def generate_demonstrations(cfg: ScenarioConfig, seed: int, per_maneuver: int) -> Demonstrations:
@@ -109,20 +114,41 @@ def generate_demonstrations(cfg: ScenarioConfig, seed: int, per_maneuver: int) -
 
     Demonstration n of maneuver m uses ``fold_in(fold_in(PRNGKey(seed), m), n)``.
     """
+    return demonstration_rollouts(cfg, seed, per_maneuver, 0)[0]
+
+
+def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, extra_steps: int):
+    """The demonstrations of :func:`generate_demonstrations` and the same rollouts continued.
+
+    Returns (demos, tracks): tracks (N, W - 1 + T_max + extra_steps, 2) float32 are the W - 1
+    history points before t = 0 (the world's constant-velocity history), then each rollout not
+    truncated at its demonstration's end, ``extra_steps`` past the longest one.
+    """
     sc = Scenario(cfg)
-    pos_all, len_all, man_all, seed_all = [], [], [], []
-    base = jax.random.PRNGKey(seed)
+    hist_all, pos_all, len_all, man_all, seed_all = [], [], [], [], []
     for m in range(len(cfg.agents.maneuvers)):
-        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, m), i))(jnp.arange(per_maneuver))
-        pos, length = _rollout_fn(sc, m, _demo_slot(cfg, m))(keys)
+        hist, pos, length = _rollout_fn(sc, m, _demo_slot(cfg, m), sc.max_steps)(_keys(seed, m, per_maneuver))
+        hist_all.append(np.asarray(hist, np.float32))
         pos_all.append(np.asarray(pos, np.float32))
         len_all.append(np.asarray(length, np.int32))
         man_all.append(np.full(per_maneuver, m, np.int32))
         seed_all.append(seed * 1_000_000 + m * 100_000 + np.arange(per_maneuver, dtype=np.int64))
-    t_max = int(max(l.max() for l in len_all))
-    return Demonstrations(positions=np.concatenate(pos_all)[:, :t_max], lengths=np.concatenate(len_all),
-                          maneuver=np.concatenate(man_all), seeds=np.concatenate(seed_all),
-                          maneuver_names=tuple(cfg.agents.maneuvers), control_period=cfg.world.control_period_s)
+    lengths = np.concatenate(len_all)
+    t_max = int(lengths.max())
+    pos = np.concatenate(pos_all)
+    valid = np.arange(pos.shape[1])[None, :] < lengths[:, None]
+    padded = np.where(valid[..., None], pos, pos[np.arange(len(pos)), lengths - 1][:, None])
+    demos = Demonstrations(positions=padded[:, :t_max], lengths=lengths, maneuver=np.concatenate(man_all),
+                           seeds=np.concatenate(seed_all), maneuver_names=tuple(cfg.agents.maneuvers),
+                           control_period=cfg.world.control_period_s)
+    if extra_steps == 0:
+        return demos, None
+    steps = t_max + extra_steps
+    if steps > sc.max_steps:  # continue past the world's time limit: roll out again, longer
+        pos = np.concatenate([np.asarray(_rollout_fn(sc, m, _demo_slot(cfg, m), steps)(
+            _keys(seed, m, per_maneuver))[1], np.float32) for m in range(len(cfg.agents.maneuvers))])
+    tracks = np.concatenate([np.concatenate(hist_all)[:, :-1], pos[:, :steps]], axis=1)
+    return demos, tracks
 
 
 def save_demonstrations(path: str | Path, demos: Demonstrations) -> None:
