@@ -414,7 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="results", help="directory for result files (default: results/)")
     s.add_argument("--figures", default="figures", help="directory for the figures (default: figures/)")
     s.add_argument("--trials", type=argtypes.positive_int, default=None, help="closed-loop trials per row (default: the configs')")
-    s.add_argument("--quick", action="store_true", help="small profile grid and refinement (a smoke run)")
+    s.add_argument("--quick", action="store_true", help="every stage smaller (100 trials per row, 30 demonstrations per "
+                   "maneuver, a fifth of the paper protocol, a small profile grid, smoke refinement): a quick look")
     s.set_defaults(func=_cmd_reproduce)
     return p
 

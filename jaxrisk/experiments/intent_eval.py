@@ -169,14 +169,16 @@ def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, l
 
 def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolate",
              cov_source: str = "displacement", seed: int = 0,
-             lib: tubes.TubeLibrary | None = None, source: str = "demonstrations") -> IntentEvaluation:
+             lib: tubes.TubeLibrary | None = None, source: str = "demonstrations",
+             paper_tests: int | None = None) -> IntentEvaluation:
     """The ``intent.json`` payload for one scenario (module docstring).
 
     successors: None (``cfg.intent.successors``) or anything :func:`make_transitions` takes;
     short_rule, cov_source: the likelihood's options (:mod:`jaxrisk.intent.likelihood`).
     Predictions use the displacement covariance (:func:`jaxrisk.intent.predict.predict`).
     lib: evaluate this library (e.g. ``jaxrisk fit --tracks``) instead of fitting the config's
-    demonstrations; source names where it came from in ``settings``.
+    demonstrations; source names where it came from in ``settings``. paper_tests: the paper
+    protocol's number of tests (default ``PAPER_TESTS``, the paper's).
     """
     t0 = time.perf_counter()
     e, i = cfg.experiment, cfg.intent
@@ -190,7 +192,7 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     # The paper's scripts score eq. 5 with the per-clock Sigma[M][i] and predict with
     # Sigma[M][i+t]; its test trajectories are independent per-clock draws, which that
     # likelihood models exactly. Our default (displacement covariances) is reported beside.
-    tests = PAPER_TESTS.get(cfg.name, 1000)
+    tests = PAPER_TESTS.get(cfg.name, 1000) if paper_tests is None else paper_tests
     paper_model = flt.make_intent_model(lib, i.window, succ, i.switch_prob, short_rule, "marginal")
     paper = paper_protocol(cfg, paper_model, jax.random.fold_in(key, 0), tests, "marginal")
     paper["likelihood_cov"] = paper["prediction_cov"] = "marginal"

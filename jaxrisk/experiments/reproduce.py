@@ -18,16 +18,18 @@ closed-loop sweeps chunk by chunk instead of starting over):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import load_config
+from ..config import load_config, replace
 from ..intent.from_config import fit_library, intent_model
 from ..world.demos import generate_demonstrations, save_demonstrations
 from .figures import PAPER_FIG5, plot_scenario, plot_trial
-from .intent_eval import evaluate, summary_line
+from .intent_eval import PAPER_TESTS, evaluate, summary_line
 from .planners import PlannerSpec
 from .profile import run_profile
 from .refine_report import run_refine_report
@@ -42,9 +44,33 @@ PAPER_TABLE1 = {
     "lane_change": {("conservative", 0.001): (100.0, 26.74), ("risky", 0.001): (28.6, 19.20),
                     ("ours", 0.001): (100.0, 24.67), ("ours", 0.01): (99.8, 23.19)},
 }
-# The profile of the reproduction: Fig. 7's grid, with a per-cell budget that keeps the whole
-# command within its time target (a cell over budget is reported as such, not dropped).
-PROFILE = dict(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats=5, budget_s=20.0)
+
+
+@dataclass(frozen=True)
+class ReproduceSettings:
+    """What a reproduction runs; every stage scales with it.
+
+    trials: closed-loop trials per Table 1 / Fig. 5 row (None: ``experiment.trials``);
+    demos_per_maneuver: demonstrations per maneuver for the tubes and the held-out drivers
+    (None: ``experiment.demos_per_maneuver``); paper_tests_fraction: share of the paper
+    protocol's tests; profile: the Fig. 7 grid, with a per-cell budget (a cell over budget is
+    reported as such, not dropped); refine_quick: the refinement report's smoke settings.
+    """
+
+    quick: bool
+    trials: int | None
+    demos_per_maneuver: int | None
+    paper_tests_fraction: float
+    profile: dict
+    refine_quick: bool
+
+
+FULL = ReproduceSettings(quick=False, trials=None, demos_per_maneuver=None, paper_tests_fraction=1.0,
+                         profile=dict(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats=5, budget_s=20.0),
+                         refine_quick=False)
+QUICK = ReproduceSettings(quick=True, trials=100, demos_per_maneuver=30, paper_tests_fraction=0.2,
+                          profile=dict(agents=(1, 2, 3), horizons=(1, 2), repeats=2, budget_s=20.0),
+                          refine_quick=True)
 
 
 def _table1_specs(name: str):
@@ -58,27 +84,36 @@ def _step(title: str):
 
 def reproduce(out: Path, trials: int | None = None, quick: bool = False,
               figures: Path = Path("figures")) -> dict:
-    """Run every step (module docstring); returns the timings (s) per step."""
+    """Run every step (module docstring); returns the timings (s) per step. ``quick``: the
+    ``QUICK`` settings (every stage smaller); ``trials`` overrides either's trial count."""
+    settings = QUICK if quick else FULL
+    if trials is not None:
+        settings = dataclasses.replace(settings, trials=trials)
     out, figures_dir = Path(out), Path(figures)
     out.mkdir(parents=True, exist_ok=True)
     figures_dir.mkdir(parents=True, exist_ok=True)
+    (out / "settings.json").write_text(json.dumps(dataclasses.asdict(settings), indent=2))
     timings = {}
     for name in CONFIGS:
         t0 = _step(f"{name}: demonstrations, tubes, intent evaluation")
         cfg = load_config(name)
+        if settings.demos_per_maneuver is not None:
+            cfg = replace(cfg, experiment=dataclasses.replace(cfg.experiment,
+                                                              demos_per_maneuver=settings.demos_per_maneuver))
         demos = generate_demonstrations(cfg, cfg.experiment.demo_seed, cfg.experiment.demos_per_maneuver)
         save_demonstrations(out / f"demos_{name}.npz", demos)
         plot_scenario(cfg, demos, figures_dir / f"scenario_{name}.png")
         (out / name).mkdir(exist_ok=True)
         lib = fit_library(cfg, demos)
-        intent = evaluate(cfg, lib=lib)
+        tests = max(1, round(settings.paper_tests_fraction * PAPER_TESTS[name]))
+        intent = evaluate(cfg, lib=lib, paper_tests=tests)
         (out / name / "intent.json").write_text(json.dumps(intent.to_json(), indent=2))
         print(summary_line(intent), flush=True)
         timings[f"{name}_intent"] = time.perf_counter() - t0
 
         t0 = _step(f"{name}: Table 1")
         model = intent_model(cfg, lib)
-        n = trials or cfg.experiment.trials
+        n = settings.trials or cfg.experiment.trials
         specs = _table1_specs(name)
         run_sweep(cfg, model, specs, trials=n, seed=cfg.experiment.seed, out_dir=out / name, resume=True)
         ours = next(s for s in specs if s.name == "ours")
@@ -94,19 +129,19 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
             timings["risk_sweep"] = time.perf_counter() - t0
 
     t0 = _step("planning-time profile (Fig. 7)")
-    grid = dict(PROFILE, agents=(1, 2, 3), horizons=(1, 2), repeats=2) if quick else PROFILE
+    grid = settings.profile
     run_profile(grid["agents"], grid["horizons"], grid["repeats"], grid["budget_s"], out / "profile",
                 config="lane_change")
     shutil.copyfile(out / "profile" / "planning_time.png", figures_dir / "planning_time.png")
     timings["profile"] = time.perf_counter() - t0
 
     t0 = _step("tube refinement and real lane changes")
-    run_refine_report(out / "refine", figures_dir, quick=quick, demos_dir=out)
+    run_refine_report(out / "refine", figures_dir, quick=settings.refine_quick, demos_dir=out)
     timings["refine"] = time.perf_counter() - t0
 
     timings["total"] = sum(timings.values())
     (out / "timings.json").write_text(json.dumps(timings, indent=2))
-    report = render_report(out, timings)
+    report = render_report(out, timings, settings)
     (out / "report.md").write_text(report)
     print(report)
     return timings
@@ -136,11 +171,18 @@ def _table1(out: Path, name: str) -> list[str]:
     return lines + [""]
 
 
-def render_report(out: Path, timings: dict) -> str:
+def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL) -> str:
     lines = ["# jaxrisk reproduction report", "",
              "Generated by `jaxrisk reproduce`; every number below is read from the JSON files next to this "
              "report. Intervals: Clopper-Pearson 95 % for rates, normal 95 % for mean completion times "
-             "(collision-free completions, as in the paper).", ""]
+             "(collision-free completions, as in the paper).", "",
+             f"Settings ({'quick' if settings.quick else 'full'}; `settings.json`): "
+             f"{settings.trials or 'the configs’ (1000)'} trials per row, "
+             f"{settings.demos_per_maneuver or 'the configs’ (100)'} demonstrations per maneuver, "
+             f"{settings.paper_tests_fraction:g} of the paper protocol's tests, profile grid agents "
+             f"{list(settings.profile['agents'])} x H {list(settings.profile['horizons'])} with "
+             f"{settings.profile['repeats']} repeats, refinement {'smoke' if settings.refine_quick else 'full'} "
+             "settings.", ""]
     lines += ["## Intent recognition", "",
               "| scenario | paper-protocol accuracy (paper) | end error m (paper) | held-out accuracy | "
               "held-out FDE m | constant-velocity FDE m | FDE reduction | Brier | NLL |",
