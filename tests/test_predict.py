@@ -97,6 +97,23 @@ def test_pruning_accounts_for_all_mass(lib, model):
                                    kept, rtol=1e-5)
         np.testing.assert_allclose(float(pred.pruned_mass), 1.0 - kept.sum(), atol=TOL)
         assert np.all(np.asarray(pred.prob)[~np.asarray(pred.valid)] == 0.0)
+        pred.validate()
+
+
+def test_validate_names_the_broken_invariant(lib, model):
+    log_post = np.asarray(flt.uniform_log_prior(lib))
+    pred = predict(model, log_post, np.zeros((1, 2), np.float32), horizon=3, eps=0.0, max_branches=8)
+    pred.validate()
+    broken = {
+        "shape": pred._replace(mean=pred.mean[:, :2]),
+        "sum to 1": pred._replace(pruned_mass=pred.pruned_mass + 0.1),
+        "padding": pred._replace(prob=pred.prob.at[-1].set(0.01), valid=pred.valid.at[-1].set(False)),
+        "lower triangular": pred._replace(chol=pred.chol.at[0, 0, 0, 1].set(0.3)),
+        "not finite": pred._replace(mean=pred.mean.at[0, 0, 0].set(np.nan)),
+    }
+    for expected, bad in broken.items():
+        with pytest.raises(ValueError, match=expected):
+            bad.validate()
 
 
 def test_sampling(lib, model):

@@ -4,6 +4,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.special import logsumexp
 
 from ..options import CovSource, values
@@ -35,6 +36,31 @@ class Prediction(NamedTuple):
     chol: jax.Array
     valid: jax.Array
     pruned_mass: jax.Array
+
+    def validate(self, atol: float = 1e-5) -> None:
+        """Raise ValueError naming the first broken invariant (host-side; leading batch axes
+        allowed): consistent shapes; probabilities in [0, 1], zero on padding, summing with
+        the pruned mass to 1; finite means on valid branches; lower-triangular Cholesky
+        factors with positive diagonals."""
+        prob, valid, pruned = np.asarray(self.prob), np.asarray(self.valid), np.asarray(self.pruned_mass)
+        mean, chol, maneuver = np.asarray(self.mean), np.asarray(self.chol), np.asarray(self.maneuver)
+        lead, s = prob.shape[:-1], prob.shape[-1]
+        h = mean.shape[-2]
+        expected = {"valid": (valid, lead + (s,)), "maneuver": (maneuver, lead + (s, h)),
+                    "mean": (mean, lead + (s, h, 2)), "chol": (chol, lead + (s, h, 2, 2)),
+                    "pruned_mass": (pruned, lead)}
+        for name, (x, shape) in expected.items():
+            if x.shape != shape:
+                raise ValueError(f"Prediction.{name} has shape {x.shape}, expected {shape}")
+        if np.any((prob < -atol) | (prob > 1 + atol)) or np.any(prob[~valid] != 0):
+            raise ValueError("Prediction.prob must lie in [0, 1] and be 0 on padding branches")
+        if np.any(np.abs(prob.sum(-1) + pruned - 1.0) > atol):
+            raise ValueError("Prediction.prob + pruned_mass must sum to 1")
+        if not np.isfinite(mean[valid]).all():
+            raise ValueError("Prediction.mean is not finite on a valid branch")
+        c = chol[valid]
+        if np.any(c[..., 0, 1] != 0) or not np.all((c[..., 0, 0] > 0) & (c[..., 1, 1] > 0)):
+            raise ValueError("Prediction.chol must be lower triangular with a positive diagonal")
 
 
 COV_MODES = values(CovSource)
