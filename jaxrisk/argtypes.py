@@ -68,3 +68,13 @@ def probabilities(text: str) -> list[float]:
     if not values or not all(0.0 <= v <= 1.0 for v in values):  # NaN fails too
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers in [0, 1], got {text!r}")
     return values
+
+
+def ray_address(text: str) -> str:
+    """A Ray cluster to join: ``auto``, ``ray://HOST:PORT`` (Ray Client) or ``HOST:PORT``."""
+    value = text.strip()
+    rest = value[len("ray://"):] if value.startswith("ray://") else value
+    host, _, port = rest.rpartition(":")
+    if value != "auto" and not (host and port.isdigit()):
+        raise argparse.ArgumentTypeError(f"expected 'auto', ray://HOST:PORT or HOST:PORT, got {text!r}")
+    return value

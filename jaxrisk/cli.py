@@ -73,14 +73,37 @@ def _cmd_fit(args) -> int:
     return 0
 
 
+def _backend(args):
+    """The ``--backend`` of a sweep command (a context manager: a Ray instance it starts is shut
+    down at the end); a missing ``ray`` is invalid input, not a crash."""
+    from .experiments.backends import RayMissing, make_backend
+
+    try:
+        return make_backend(args.backend, args.address, args.workers)
+    except RayMissing as exc:
+        raise ValueError(f"--backend ray: {exc}") from exc
+
+
+def _add_backend_options(s) -> None:
+    s.add_argument("--backend", choices=["local", "ray"], default="local",
+                   help="where chunks run: this process, or Ray actors (pip install 'jaxrisk[ray]')")
+    s.add_argument("--address", type=argtypes.ray_address, default=None,
+                   help="with --backend ray: 'auto' or ray://HOST:PORT of a running cluster "
+                        "(default: start a local Ray instance sized to this machine)")
+    s.add_argument("--workers", type=argtypes.positive_int, default=None,
+                   help="with --backend ray: actors (default: one per CPU of the cluster)")
+
+
 def _cmd_sweep(args) -> int:
     from .experiments.sweep import run_sweep, spec_list
 
     cfg = load_config(args.config)
     specs = spec_list(args.planners, args.risk_bounds or [cfg.planner.risk_bound])
-    res = run_sweep(cfg, _model(args, cfg), specs, trials=args.trials or cfg.experiment.trials,
-                    seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
-                    chunk=args.chunk, resume=args.resume)
+    model = _model(args, cfg)
+    with _backend(args) as backend:
+        res = run_sweep(cfg, model, specs, trials=args.trials or cfg.experiment.trials,
+                        seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
+                        chunk=args.chunk, resume=args.resume, backend=backend)
     for row in res["rows"]:
         ct = row["completion_time_s"]["mean"]
         print(f"{row['label']:<32} success {100 * row['success_rate']:6.2f} % "
@@ -95,9 +118,11 @@ def _cmd_risk_sweep(args) -> int:
     from .experiments.sweep import run_risk_sweep
 
     cfg = load_config(args.config)
-    sweep = run_risk_sweep(cfg, _model(args, cfg), args.bounds, trials=args.trials or cfg.experiment.trials,
-                           seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
-                           chunk=args.chunk, resume=args.resume)
+    model = _model(args, cfg)
+    with _backend(args) as backend:
+        sweep = run_risk_sweep(cfg, model, args.bounds, trials=args.trials or cfg.experiment.trials,
+                               seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
+                               chunk=args.chunk, resume=args.resume, backend=backend)
     for row, cal in zip(sweep["rows"], sweep["calibration"]):
         print(f"Delta={row['risk_bound']:<8g} success {100 * row['success_rate']:6.2f} %  completion "
               f"{row['completion_time_s']['mean'] or float('nan'):.2f} s  observed collisions "
@@ -147,7 +172,8 @@ def _cmd_convert(args) -> int:
 def _cmd_reproduce(args) -> int:
     from .experiments.reproduce import reproduce
 
-    reproduce(Path(args.out), trials=args.trials, quick=args.quick)
+    with _backend(args) as backend:
+        reproduce(Path(args.out), trials=args.trials, quick=args.quick, backend=backend)
     return 0
 
 
@@ -195,7 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--seed", type=int, default=None, help="default: experiment.seed")
         s.add_argument("--pfts", default=None, help="tube library .npz (default: fit on generated demos)")
         s.add_argument("--chunk", type=argtypes.positive_int, default=250, help="trials per chunk written to disk")
-        s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+        s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out "
+                                                             "(under either backend)")
+        _add_backend_options(s)
         s.add_argument("--out", required=True)
         s.set_defaults(func=func)
 
@@ -228,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="results", help="directory for result files (default: results/)")
     s.add_argument("--trials", type=argtypes.positive_int, default=None, help="closed-loop trials per row (default: the configs')")
     s.add_argument("--quick", action="store_true", help="small profile grid and refinement (a smoke run)")
+    _add_backend_options(s)
     s.set_defaults(func=_cmd_reproduce)
     return p
 

@@ -45,6 +45,7 @@ from ..planner.vehicle import PlanningTables, VehicleProblem, make_planning_tabl
 from ..planner.workers import worker_pool
 from ..risk.montecarlo import agent_branch_draws
 from ..world.scenario import Scenario
+from .sharding import trial_mesh, trial_parallel
 
 PLANNERS = ("ours", "ours_exact", "conservative", "risky", "acceleration_based")
 FAVOURABLE = {"left_turn": "slow_down", "lane_change": "keep_lane"}
@@ -173,13 +174,15 @@ def fixed_maneuver_posterior(log_post, mask, target):
 
 
 @functools.lru_cache(maxsize=4)
-def _compiled(cfg: ScenarioConfig):
+def _compiled(cfg: ScenarioConfig, mesh=None):
     """The jitted kernels of a scenario, shared by every planner spec (one compilation per
     config and model shape rather than per sweep row): perceive, tables, step, reset,
-    positions, fallback."""
+    positions, fallback. With a device ``mesh`` their trial axis is split over it
+    (``sharding.trial_parallel``; without one they are the plain kernels)."""
     sc = Scenario(cfg)
     intent = cfg.intent
     h = horizon_steps(cfg)
+    shard = trial_parallel(mesh)
 
     def one_agent(model, log_prior, window, fixed, target):
         fr = filter_step(model, log_prior, window, intent.scheme)
@@ -192,20 +195,27 @@ def _compiled(cfg: ScenarioConfig):
         return jax.vmap(jax.vmap(agent))(log_prior, states.history[:, 1:])
 
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
+    # The rows are gathered before the split, so each device builds the tables of its share of
+    # the picked rows, whichever devices hold their states.
+    build_rows = shard(lambda picked, draws: jax.lax.map(lambda x: build(x[0], x[1], draws), picked),
+                       replicated=(1,))
 
     def tables(states, preds, rows, draws):
         picked = jax.tree.map(lambda x: x[rows], (states, preds))
-        return jax.lax.map(lambda x: build(x[0], x[1], draws), picked)
+        return build_rows(picked, draws)
 
-    return (jax.jit(perceive), jax.jit(tables), jax.jit(jax.vmap(sc.step)), jax.jit(jax.vmap(sc.reset)),
-            jax.jit(jax.vmap(sc.positions)), jax.jit(jax.vmap(sc.fallback_action)))
+    return (jax.jit(shard(perceive, replicated=(0, 3, 4))), jax.jit(tables), jax.jit(shard(jax.vmap(sc.step))),
+            jax.jit(shard(jax.vmap(sc.reset))), jax.jit(shard(jax.vmap(sc.positions))),
+            jax.jit(shard(jax.vmap(sc.fallback_action))))
 
 
 class ClosedLoop:
     """Batched closed-loop trials of one planner on one scenario."""
 
     def __init__(self, cfg: ScenarioConfig, model: IntentModel, spec: PlannerSpec,
-                 search_workers: int = SEARCH_WORKERS):
+                 search_workers: int = SEARCH_WORKERS, devices=None):
+        """``devices``: the JAX devices the batched kernels split the trials over (default: every
+        local device; one device, no split)."""
         self.cfg, self.model, self.spec = cfg, model, spec
         self.search_workers = search_workers
         self.sc = sc = Scenario(cfg)
@@ -222,7 +232,7 @@ class ClosedLoop:
             target = None
         self.fixed = jnp.bool_(target is not None)
         self.target = jnp.full((self.M,), 1.0 / self.M) if target is None else target
-        self._perceive, self._tables, self._step, self._reset, self._positions, self._fallback = _compiled(cfg)
+        self._perceive, self._tables, self._step, self._reset, self._positions, self._fallback = _compiled(cfg, trial_mesh(devices))
         self.draws = agent_branch_draws(jax.random.PRNGKey(cfg.risk.seed), self.n, cfg.intent.max_branches,
                                         cfg.risk.samples)
         self._accel_rule = jax.jit(self._acceleration_rule)

@@ -52,8 +52,9 @@ def _step(title: str):
     return time.perf_counter()
 
 
-def reproduce(out: Path, trials: int | None = None, quick: bool = False) -> dict:
-    """Run every step (module docstring); returns the timings (s) per step."""
+def reproduce(out: Path, trials: int | None = None, quick: bool = False, backend=None) -> dict:
+    """Run every step (module docstring); returns the timings (s) per step. ``backend`` runs the
+    closed-loop sweeps' chunks (``experiments.backends``; default: this process)."""
     from ..intent.evaluate import evaluate, summary_line
     from ..intent.from_config import fit_library, intent_model
     from ..intent.refine import run_refine_report
@@ -82,7 +83,8 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False) -> dict
         model = intent_model(cfg, lib)
         n = trials or cfg.experiment.trials
         specs = _table1_specs(name)
-        run_sweep(cfg, model, specs, trials=n, seed=cfg.experiment.seed, out_dir=out / name, resume=True)
+        run_sweep(cfg, model, specs, trials=n, seed=cfg.experiment.seed, out_dir=out / name, resume=True,
+                  backend=backend)
         ours = next(s for s in specs if s.name == "ours")
         data = load_row(out / name / "chunks" / row_name(ours))
         plot_trial(cfg, data, 0, ours.label, FIGURES / f"trial_{name}.png")
@@ -91,7 +93,7 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False) -> dict
         if name == "left_turn":
             t0 = _step("left_turn: risk-bound sweep (Fig. 5)")
             run_risk_sweep(cfg, model, PAPER_FIG5["risk_bound"], trials=n, seed=cfg.experiment.seed,
-                           out_dir=out / "risk_sweep", resume=True)
+                           out_dir=out / "risk_sweep", resume=True, backend=backend)
             shutil.copyfile(out / "risk_sweep" / "risk_sweep.png", FIGURES / "risk_sweep.png")
             timings["risk_sweep"] = time.perf_counter() - t0
 

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from ..config import ScenarioConfig
 from ..intent.filter import IntentModel
-from .loop import OUTCOMES, ClosedLoop, PlannerSpec, TrialLog
+from .loop import OUTCOMES, PlannerSpec, TrialLog
 
 DEFAULT_CHUNK = 250
 PER_TRIAL_KEYS = ("outcome", "completion_time_s", "fallback_steps", "steps", "min_distance_m", "agent_maneuver",
@@ -147,8 +147,16 @@ def summarise(spec: PlannerSpec, data: dict, horizon_steps: int) -> dict:
 
 
 def run_sweep(cfg: ScenarioConfig, model: IntentModel, specs: list[PlannerSpec], *, trials: int, seed: int,
-              out_dir: Path, chunk: int = DEFAULT_CHUNK, resume: bool = False, extra: dict | None = None) -> dict:
-    """Run every row, chunk by chunk, then write results.json and trials.csv; returns results."""
+              out_dir: Path, chunk: int = DEFAULT_CHUNK, resume: bool = False, extra: dict | None = None,
+              backend=None) -> dict:
+    """Run every row, chunk by chunk, then write results.json and trials.csv; returns results.
+
+    ``backend`` (``experiments.backends``; default: this process) runs the missing chunks; each
+    is written here as it finishes, whichever worker ran it, so a sweep interrupted under one
+    backend resumes under either."""
+    from .backends import ChunkTask, LocalBackend
+
+    backend = backend or LocalBackend()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     chunk = min(chunk, trials)
@@ -164,24 +172,30 @@ def run_sweep(cfg: ScenarioConfig, model: IntentModel, specs: list[PlannerSpec],
     man_path.write_text(json.dumps(manifest, indent=2))
 
     t_start = time.perf_counter()
-    starts = list(range(0, trials, chunk))
+    chunk_path = lambda task: out_dir / "chunks" / task.row / f"chunk_{task.start // chunk:04d}.npz"
+    tasks = [ChunkTask(row_name(spec), spec, start, min(chunk, trials - start))
+             for spec in specs for start in range(0, trials, chunk)]
+    todo = [t for t in tasks if not chunk_path(t).exists()]
     bar = tqdm(total=trials * len(specs), unit="trial", disable=not sys.stderr.isatty(), dynamic_ncols=True)
-    for spec in specs:
-        loop = None
-        for start in starts:
-            path = out_dir / "chunks" / row_name(spec) / f"chunk_{start // chunk:04d}.npz"
-            count = min(chunk, trials - start)
-            if path.exists():
-                bar.update(count)
-                continue
-            loop = loop or ClosedLoop(cfg, model, spec)
-            bar.set_description(f"{cfg.name} {spec.label}")
-            steps = iter(range(1, 1 << 30))
-            log = loop.run(trial_keys(seed, start, count), progress=lambda _: bar.set_postfix(step=next(steps)))
-            save_chunk(path, log, start)
-            bar.update(count)
-    bar.close()
+    bar.update(sum(t.count for t in tasks) - sum(t.count for t in todo))
+
+    def on_done(task, log):
+        save_chunk(chunk_path(task), log, task.start)
+        bar.update(task.count)
+
+    def progress(task, step):
+        if step == 1:
+            bar.set_description(f"{cfg.name} {task.spec.label}")
+        bar.set_postfix(step=step)
+
+    if backend.name != "local":
+        bar.set_description(f"{cfg.name} on {backend.name}")
+    try:
+        backend.run_chunks(cfg, model, seed, todo, on_done, progress)
+    finally:
+        bar.close()
     wall = time.perf_counter() - t_start
+    extra = dict(extra or {}, backend=backend.describe())
     return write_results(cfg, specs, trials=trials, seed=seed, out_dir=out_dir, wall_time_s=wall, extra=extra)
 
 
@@ -245,12 +259,13 @@ def monotone_within_intervals(values, intervals, increasing: bool) -> bool:
 
 
 def run_risk_sweep(cfg, model, bounds: list[float], *, trials: int, seed: int, out_dir: Path,
-                   chunk: int = DEFAULT_CHUNK, resume: bool = False) -> dict:
+                   chunk: int = DEFAULT_CHUNK, resume: bool = False, backend=None) -> dict:
     """Planner ``ours`` at each risk bound (paper Fig. 5): risk_sweep.json and risk_sweep.png."""
     from .figures import PAPER_FIG5, plot_risk_sweep
 
     specs = [PlannerSpec("ours", b) for b in bounds]
-    res = run_sweep(cfg, model, specs, trials=trials, seed=seed, out_dir=out_dir, chunk=chunk, resume=resume)
+    res = run_sweep(cfg, model, specs, trials=trials, seed=seed, out_dir=out_dir, chunk=chunk, resume=resume,
+                    backend=backend)
     rows = res["rows"]
     sweep = {"scenario": res["scenario"], "trials": trials, "seed": seed, "rows": rows, "paper_fig5": PAPER_FIG5,
              "monotone": {
