@@ -99,8 +99,8 @@ def _cmd_sweep(args) -> int:
 
     cfg = load_config(args.config)
     specs = spec_list(args.planners, args.risk_bounds or [cfg.planner.risk_bound])
-    model = _model(args, cfg)
-    with _backend(args) as backend:
+    with _backend(args) as backend:  # first: a bad --backend stops the command before the tubes are fitted
+        model = _model(args, cfg)
         res = run_sweep(cfg, model, specs, trials=args.trials or cfg.experiment.trials,
                         seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
                         chunk=args.chunk, resume=args.resume, backend=backend)
@@ -118,8 +118,8 @@ def _cmd_risk_sweep(args) -> int:
     from .experiments.sweep import run_risk_sweep
 
     cfg = load_config(args.config)
-    model = _model(args, cfg)
     with _backend(args) as backend:
+        model = _model(args, cfg)
         sweep = run_risk_sweep(cfg, model, args.bounds, trials=args.trials or cfg.experiment.trials,
                                seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
                                chunk=args.chunk, resume=args.resume, backend=backend)

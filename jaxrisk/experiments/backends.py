@@ -89,14 +89,13 @@ class LocalBackend:
 class ChunkWorker:
     """The body of a Ray actor: one scenario, one model, loops compiled on first use and kept."""
 
-    def __init__(self, cfg: ScenarioConfig, model, search_workers: int, kill: str | None = None):
+    def __init__(self, cfg: ScenarioConfig, model, search_workers: int):
         import jax
         import jax.numpy as jnp
 
         self.cfg, self.search_workers = cfg, search_workers
         self.model = jax.tree.map(jnp.asarray, model)
         self.loops = {}
-        self.kill = kill.split(",", 2) if kill else None
 
     def where(self) -> dict:
         import jax
@@ -106,17 +105,19 @@ class ChunkWorker:
         return {"source": str(Path(jaxrisk.__file__).resolve().parent), "pid": os.getpid(),
                 "devices": len(jax.local_devices())}
 
-    def _die_here(self, task: ChunkTask) -> bool:
-        if not self.kill or self.kill[:2] != [task.row, str(task.start)]:
+    @staticmethod
+    def _die_here(task: ChunkTask, kill: str | None) -> bool:
+        parts = kill.split(",", 2) if kill else None
+        if not parts or len(parts) < 3 or parts[:2] != [task.row, str(task.start)]:
             return False
         try:
-            os.close(os.open(self.kill[2], os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            os.close(os.open(parts[2], os.O_CREAT | os.O_EXCL | os.O_WRONLY))
         except FileExistsError:
             return False
         return True
 
-    def run(self, task: ChunkTask, seed: int):
-        """(log, seconds in the closed loop, peak resident MiB of this process)."""
+    def run(self, task: ChunkTask, seed: int, kill: str | None = None):
+        """(log, seconds in the closed loop, peak resident MiB, pid of this process)."""
         import resource
 
         t0 = time.perf_counter()
@@ -125,13 +126,13 @@ class ChunkWorker:
             loop = self.loops[task.spec] = ClosedLoop(self.cfg, self.model, task.spec,
                                                       search_workers=self.search_workers)
         tick = None
-        if self._die_here(task):
+        if self._die_here(task, kill):
             def tick(_, steps=iter(range(1 << 30))):
                 if next(steps) == 2:
                     os._exit(1)  # no cleanup, no reply: as a killed or crashed process leaves it
         log = loop.run(trial_keys(seed, task.start, task.count), progress=tick)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        return log, time.perf_counter() - t0, peak
+        return log, time.perf_counter() - t0, peak, os.getpid()
 
 
 def _require_ray():
@@ -144,6 +145,21 @@ def _require_ray():
 
 class RayMissing(ImportError):
     """``ray`` is not installed."""
+
+
+def _fingerprint(tree) -> str:
+    """A digest of a pytree of host arrays (structure, dtypes, shapes and bytes)."""
+    import hashlib
+
+    import jax
+
+    leaves, treedef = jax.tree.flatten(tree)
+    h = hashlib.sha256(str(treedef).encode())
+    for leaf in leaves:
+        a = np.ascontiguousarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _source_root() -> str:
@@ -221,7 +237,7 @@ class RayBackend:
         if self._actor_cls is None:
             self._actor_cls = self._ray.remote(ChunkWorker)
         cls = self._actor_cls.options(num_cpus=self.cpus_per_worker, runtime_env=self._runtime_env(), max_restarts=0)
-        return cls.remote(cfg, model_ref, self.search_workers, os.environ.get(KILL_ENV))
+        return cls.remote(cfg, model_ref, self.search_workers)
 
     def _check_source(self, actors) -> None:
         """A local actor that imported another jaxrisk than the driver would compute other numbers."""
@@ -233,17 +249,19 @@ class RayBackend:
                 raise RuntimeError(f"a Ray worker imported jaxrisk from {info['source']}, the driver from {mine}")
 
     def _actors(self, cfg, model):
-        """The pool for (cfg, model): kept between calls with the same ones (compiled kernels
-        survive), replaced otherwise."""
-        if self._pool_for is not None and self._pool_for[0] == cfg and self._pool_for[1] is model:
-            return self._pool
-        self._kill_pool()
+        """The pool for (cfg, model): kept between calls with equal ones (a model reloaded from
+        the same file included), so their compiled kernels survive; replaced otherwise."""
         import jax
 
-        self._model_ref = self._ray.put(jax.tree.map(np.asarray, model))
+        host_model = jax.tree.map(np.asarray, model)
+        key = (cfg, _fingerprint(host_model))
+        if self._pool_for == key and self._pool:
+            return self._pool
+        self._kill_pool()
+        self._model_ref = self._ray.put(host_model)
         self._pool = [self._new_actor(cfg, self._model_ref) for _ in range(self._worker_count())]
         self._check_source(self._pool)
-        self._pool_for = (cfg, model)
+        self._pool_for = key
         return self._pool
 
     def _kill_pool(self) -> None:
@@ -263,6 +281,7 @@ class RayBackend:
         ``progress`` is not called: a worker's steps are not sent to the driver."""
         ray = self._ray
         self._connect()
+        kill = os.environ.get(KILL_ENV)
         t0 = time.perf_counter()
         actors = list(self._actors(cfg, model))
         startup = time.perf_counter() - t0
@@ -273,11 +292,11 @@ class RayBackend:
             while queue or running:
                 while queue and idle:
                     actor, task = idle.pop(0), queue.popleft()
-                    running[actor.run.remote(task, seed)] = (actor, task, time.perf_counter())
+                    running[actor.run.remote(task, seed, kill)] = (actor, task, time.perf_counter())
                 ready, _ = ray.wait(list(running), num_returns=1)
                 actor, task, sent = running.pop(ready[0])
                 try:
-                    log, compute_s, peak_mib = ray.get(ready[0])
+                    log, compute_s, peak_mib, pid = ray.get(ready[0])
                 except ray.exceptions.RayActorError as exc:
                     attempts[task] = attempts.get(task, 0) + 1
                     if attempts[task] > self.retries:
@@ -298,7 +317,7 @@ class RayBackend:
                 idle.append(actor)
                 chunks.append({"row": task.row, "start": task.start, "count": task.count, "compute_s": compute_s,
                                "roundtrip_s": time.perf_counter() - sent, "first_on_actor": first[id(actor)],
-                               "peak_rss_mib": peak_mib})
+                               "peak_rss_mib": peak_mib, "pid": pid})
                 first[id(actor)] = False
                 on_done(task, log)
         except BaseException:
