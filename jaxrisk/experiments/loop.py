@@ -232,7 +232,8 @@ class ClosedLoop:
             target = None
         self.fixed = jnp.bool_(target is not None)
         self.target = jnp.full((self.M,), 1.0 / self.M) if target is None else target
-        self._perceive, self._tables, self._step, self._reset, self._positions, self._fallback = _compiled(cfg, trial_mesh(devices))
+        kernels = _compiled(cfg, trial_mesh(devices))
+        self._perceive, self._tables, self._step, self._reset, self._positions, self._fallback = kernels
         self.draws = agent_branch_draws(jax.random.PRNGKey(cfg.risk.seed), self.n, cfg.intent.max_branches,
                                         cfg.risk.samples)
         self._accel_rule = jax.jit(self._acceleration_rule)
