@@ -48,7 +48,8 @@ def chunk_bytes(out: Path) -> dict:
     files = sorted((out / "chunks").glob("*/chunk_*.npz"))
     trials = sum(int(np.load(f)["outcome"].shape[0]) for f in files)
     memory = sum(sum(a.nbytes for a in np.load(f).values()) for f in files)
-    return {"memory_bytes_per_trial": memory / trials, "disk_bytes_per_trial": sum(f.stat().st_size for f in files) / trials}
+    disk = sum(f.stat().st_size for f in files)
+    return {"memory_bytes_per_trial": memory / trials, "disk_bytes_per_trial": disk / trials}
 
 
 class Config:
@@ -129,7 +130,7 @@ def main():
         # Every configuration's actors stay up (warm) so that the timed repeats can interleave,
         # which spreads a shared machine's load changes over all of them; one sweep runs at a
         # time, so the logical CPUs beyond the physical ones are never all busy.
-        ray.init(num_cpus=max(os.cpu_count(), 8), include_dashboard=False, logging_level=logging.WARNING,
+        ray.init(address="local", num_cpus=max(os.cpu_count(), 8), include_dashboard=False, logging_level=logging.WARNING,
                  object_store_memory=512 << 20)
         init_s = time.perf_counter() - t0
         configs = [] if args.no_local else [Config("local", LocalBackend(), cfg, model, spec, args, tmp)]

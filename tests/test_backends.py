@@ -83,7 +83,8 @@ def local_ref(tubes, tmp_path_factory):
     return out
 
 
-def test_ray_sweep_gives_the_local_numbers(local_ref, tubes, ray_backend, tmp_path, monkeypatch):
+def test_ray_sweep_gives_the_local_numbers(ray_backend, local_ref, tubes, tmp_path, monkeypatch):
+    # ray_backend first: Ray starts its daemons before this process's JAX starts threads
     from jaxrisk import cli
 
     class Borrowed:  # the module's backend, left open for the next tests
@@ -147,7 +148,8 @@ class StopAfter:
         self.inner.run_chunks(cfg, model, seed, tasks, stop, progress)
 
 
-@pytest.mark.parametrize("first,then", [("local", "ray"), ("ray", "local")])  # the Ray interruption kills the pool: last
+# The Ray interruption kills the pool's actors: it comes last.
+@pytest.mark.parametrize("first,then", [("local", "ray"), ("ray", "local")])
 def test_a_sweep_interrupted_under_one_backend_resumes_under_the_other(first, then, local_ref, tubes, ray_backend,
                                                                        left_turn_cfg, tmp_path):
     backends = {"local": LocalBackend(), "ray": ray_backend}

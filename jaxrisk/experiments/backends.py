@@ -175,7 +175,8 @@ class RayBackend:
     ``address``: None starts a local Ray instance sized to this machine (``num_cpus``, default
     every core) and shuts it down on ``close``; ``"auto"`` or ``"ray://host:port"`` joins a
     running cluster, which must have jaxrisk's dependencies installed (the driver's jaxrisk
-    source itself is shipped with ``runtime_env`` ``py_modules``). A local instance's actors
+    source itself is shipped with the job's ``runtime_env`` ``py_modules``, so a Ray already
+    initialised in this process for a cluster must have been given it). A local instance's actors
     import jaxrisk from the driver's own source folder (``PYTHONPATH``), so an uninstalled
     checkout works. If Ray is already initialised in this process it is used and left running.
 
@@ -210,22 +211,27 @@ class RayBackend:
         if self.address is None:
             cpus = self.num_cpus or (int(np.ceil(self.workers * self.cpus_per_worker)) if self.workers
                                      else os.cpu_count())
-            # A bounded object store: it only holds chunk logs in flight to the driver.
-            ray.init(num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING,
+            # "local": a new instance, never a cluster that happens to run on this machine. A
+            # bounded object store: it only holds chunk logs in flight to the driver.
+            ray.init(address="local", num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING,
                      object_store_memory=512 << 20)
         else:
-            ray.init(address=self.address, logging_level=logging.WARNING)
+            # Ray uploads a local folder only for a whole job, not per actor.
+            ray.init(address=self.address, logging_level=logging.WARNING,
+                     runtime_env={"py_modules": [str(Path(_source_root()) / "jaxrisk")]})
         self._started = True
         self.init_s = time.perf_counter() - t0
 
     def _local_cluster(self) -> bool:
         return self.address is None
 
-    def _runtime_env(self) -> dict:
-        if self._local_cluster():
-            paths = [_source_root()] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
-            return {"env_vars": {"PYTHONPATH": os.pathsep.join(dict.fromkeys(paths))}}
-        return {"py_modules": [str(Path(_source_root()) / "jaxrisk")]}
+    def _runtime_env(self) -> dict | None:
+        """A local instance's actors: the driver's source folder first on their path (a
+        cluster's job ships it instead, ``_connect``)."""
+        if not self._local_cluster():
+            return None
+        paths = [_source_root()] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+        return {"env_vars": {"PYTHONPATH": os.pathsep.join(dict.fromkeys(paths))}}
 
     def _worker_count(self) -> int:
         if self.workers:
@@ -236,7 +242,9 @@ class RayBackend:
     def _new_actor(self, cfg, model_ref):
         if self._actor_cls is None:
             self._actor_cls = self._ray.remote(ChunkWorker)
-        cls = self._actor_cls.options(num_cpus=self.cpus_per_worker, runtime_env=self._runtime_env(), max_restarts=0)
+        env = self._runtime_env()
+        options = {"runtime_env": env} if env else {}
+        cls = self._actor_cls.options(num_cpus=self.cpus_per_worker, max_restarts=0, **options)
         return cls.remote(cfg, model_ref, self.search_workers)
 
     def _check_source(self, actors) -> None:
@@ -337,6 +345,9 @@ class RayBackend:
         self._started = False
 
     def __enter__(self):
+        # Started before the caller's JAX work: Ray forks its daemons, and a fork after JAX
+        # has started its threads draws JAX's fork warning.
+        self._connect()
         return self
 
     def __exit__(self, *exc):
