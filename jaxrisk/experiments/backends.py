@@ -30,7 +30,6 @@ import numpy as np
 from ..config import ScenarioConfig
 from ..intent.filter import IntentModel
 from .loop import SEARCH_WORKERS, ClosedLoop, PlannerSpec, TrialLog
-from .sweep import trial_keys
 
 RAY_SEARCH_WORKERS = 0
 """Search processes per Ray actor. An actor is given one CPU and searches in its own process:
@@ -42,6 +41,15 @@ KILL_ENV = "JAXRISK_TEST_KILL_CHUNK"
 """Fault injection for the tests: ``ROW,FIRST_TRIAL,MARKER`` makes the actor running that chunk
 exit abruptly a few steps in, once (the first actor to create the file MARKER does)."""
 INSTALL_HINT = "the Ray backend needs ray: pip install 'jaxrisk[ray]'"
+
+
+def trial_keys(seed: int, start: int, count: int):
+    """The keys of trials ``start .. start + count - 1``: ``fold_in(PRNGKey(seed), i)``, the same
+    whichever chunk or worker runs trial i."""
+    import jax
+
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(start, start + count))
 
 
 class ChunkTask(NamedTuple):

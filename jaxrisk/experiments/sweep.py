@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from ..config import ScenarioConfig
 from ..intent.filter import IntentModel
+from .backends import ChunkTask, LocalBackend, trial_keys  # noqa: F401 (trial_keys: part of this module's API)
 from .loop import OUTCOMES, PlannerSpec, TrialLog
 
 DEFAULT_CHUNK = 250
@@ -54,11 +55,6 @@ def versions() -> dict:
 
 def row_name(spec: PlannerSpec) -> str:
     return spec.name if spec.risk_bound is None else f"{spec.name}_delta{spec.risk_bound:g}"
-
-
-def trial_keys(seed: int, start: int, count: int):
-    base = jax.random.PRNGKey(seed)
-    return jax.vmap(lambda i: jax.random.fold_in(base, i))(np.arange(start, start + count))
 
 
 def save_chunk(path: Path, log: TrialLog, first_trial: int) -> None:
@@ -154,8 +150,6 @@ def run_sweep(cfg: ScenarioConfig, model: IntentModel, specs: list[PlannerSpec],
     ``backend`` (``experiments.backends``; default: this process) runs the missing chunks; each
     is written here as it finishes, whichever worker ran it, so a sweep interrupted under one
     backend resumes under either."""
-    from .backends import ChunkTask, LocalBackend
-
     backend = backend or LocalBackend()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
