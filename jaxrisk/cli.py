@@ -99,6 +99,27 @@ def _cmd_fit(args) -> int:
     return 0
 
 
+def _backend(args):
+    """The ``--backend`` of a sweep command (a context manager: a Ray instance it starts is shut
+    down at the end); a missing ``ray`` is invalid input, not a crash."""
+    from .experiments.backends import RayMissing, make_backend
+
+    try:
+        return make_backend(args.backend, args.address, args.workers)
+    except RayMissing as exc:
+        raise ValueError(f"--backend ray: {exc}") from exc
+
+
+def _add_backend_options(s) -> None:
+    s.add_argument("--backend", choices=["local", "ray"], default="local",
+                   help="where chunks run: this process, or Ray actors (pip install 'jaxrisk[ray]')")
+    s.add_argument("--address", type=argtypes.ray_address, default=None,
+                   help="with --backend ray: 'auto' or ray://HOST:PORT of a running cluster "
+                        "(default: start a local Ray instance sized to this machine)")
+    s.add_argument("--workers", type=argtypes.positive_int, default=None,
+                   help="with --backend ray: actors (default: one per CPU of the cluster)")
+
+
 def _cmd_sweep(args) -> int:
     from .experiments.planners import PlannerSpec
     from .experiments.sweep import run_sweep, spec_list
@@ -108,9 +129,11 @@ def _cmd_sweep(args) -> int:
     specs = spec_list(args.planners if args.planners is not None else ([] if args.planner_plugin else ["ours"]),
                       bounds)
     specs += [PlannerSpec(ref, b, plugin=ref) for ref in args.planner_plugin for b in bounds]
-    res = run_sweep(cfg, _model(args, cfg), specs, trials=args.trials or cfg.experiment.trials,
-                    seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
-                    chunk=args.chunk, resume=args.resume)
+    with _backend(args) as backend:  # first: a bad --backend stops the command before the tubes are fitted
+        model = _model(args, cfg)
+        res = run_sweep(cfg, model, specs, trials=args.trials or cfg.experiment.trials,
+                        seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
+                        chunk=args.chunk, resume=args.resume, backend=backend)
     for row in res.rows:
         ct = row.completion_time_s.mean
         print(f"{row.label:<32} success {100 * row.success_rate:6.2f} % "
@@ -125,9 +148,11 @@ def _cmd_risk_sweep(args) -> int:
     from .experiments.sweep import run_risk_sweep
 
     cfg = load_config(args.config)
-    sweep = run_risk_sweep(cfg, _model(args, cfg), args.bounds, trials=args.trials or cfg.experiment.trials,
-                           seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
-                           chunk=args.chunk, resume=args.resume)
+    with _backend(args) as backend:
+        model = _model(args, cfg)
+        sweep = run_risk_sweep(cfg, model, args.bounds, trials=args.trials or cfg.experiment.trials,
+                               seed=cfg.experiment.seed if args.seed is None else args.seed, out_dir=Path(args.out),
+                               chunk=args.chunk, resume=args.resume, backend=backend)
     for row, cal in zip(sweep.rows, sweep.calibration):
         print(f"Delta={row.risk_bound:<8g} success {100 * row.success_rate:6.2f} %  completion "
               f"{row.completion_time_s.mean or float('nan'):.2f} s  observed collisions "
@@ -260,7 +285,8 @@ def _cmd_convert(args) -> int:
 def _cmd_reproduce(args) -> int:
     from .experiments.reproduce import reproduce
 
-    reproduce(Path(args.out), trials=args.trials, quick=args.quick, figures=Path(args.figures))
+    with _backend(args) as backend:
+        reproduce(Path(args.out), trials=args.trials, quick=args.quick, figures=Path(args.figures), backend=backend)
     return 0
 
 
@@ -283,7 +309,9 @@ def _add_sweep_commands(sub) -> None:
         s.add_argument("--seed", type=int, default=None, help="default: experiment.seed")
         s.add_argument("--pfts", default=None, help="tube library .npz (default: fit on generated demos)")
         s.add_argument("--chunk", type=argtypes.positive_int, default=250, help="trials per chunk written to disk")
-        s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
+        s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out "
+                                                             "(under either backend)")
+        _add_backend_options(s)
         s.add_argument("--out", required=True)
         s.set_defaults(func=func)
 
@@ -416,6 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--trials", type=argtypes.positive_int, default=None, help="closed-loop trials per row (default: the configs')")
     s.add_argument("--quick", action="store_true", help="every stage smaller (100 trials per row, 30 demonstrations per "
                    "maneuver, a fifth of the paper protocol, a small profile grid, smoke refinement): a quick look")
+    _add_backend_options(s)
     s.set_defaults(func=_cmd_reproduce)
     return p
 

@@ -34,6 +34,7 @@ from ..planner.workers import worker_pool
 from ..risk.montecarlo import agent_branch_draws
 from ..world.scenario import Scenario
 from .planners import PlannerSpec, SearchJob, SearchPlanner, solve_piece
+from .sharding import trial_mesh, trial_parallel
 
 OUTCOMES = ("success", "near_collision", "timeout")
 
@@ -119,31 +120,40 @@ class Kernels(NamedTuple):
 
 
 @functools.lru_cache(maxsize=4)
-def _compiled(cfg: ScenarioConfig) -> Kernels:
+def _compiled(cfg: ScenarioConfig, mesh=None) -> Kernels:
     """The kernels of a scenario, shared by every planner spec (one compilation per config and
-    model shape rather than per sweep row)."""
+    model shape rather than per sweep row). With a device ``mesh`` their trial axis is split
+    over it (``sharding.trial_parallel``; without one they are the plain kernels)."""
     sc = Scenario(cfg)
     settings = RecognizerSettings.from_config(cfg)
+    shard = trial_parallel(mesh)
 
     def perceive_all(model, states, log_prior, fixed, target):
         agent = lambda p, w: perceive(model, settings, p, w, fixed, target)
         return jax.vmap(jax.vmap(agent))(log_prior, states.history[:, 1:])
 
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
+    # The rows are gathered before the split, so each device builds the tables of its share of
+    # the picked rows, whichever devices hold their states.
+    build_rows = shard(lambda picked, draws: jax.lax.map(lambda x: build(x[0], x[1], draws), picked),
+                       replicated=(1,))
 
     def tables(states, preds, rows, draws):
         picked = jax.tree.map(lambda x: x[rows], (states, preds))
-        return jax.lax.map(lambda x: build(x[0], x[1], draws), picked)
+        return build_rows(picked, draws)
 
-    return Kernels(jax.jit(perceive_all), jax.jit(tables), jax.jit(jax.vmap(sc.step)), jax.jit(jax.vmap(sc.reset)),
-                   jax.jit(jax.vmap(sc.positions)), jax.jit(jax.vmap(sc.fallback_action)))
+    return Kernels(jax.jit(shard(perceive_all, replicated=(0, 3, 4))), jax.jit(tables),
+                   jax.jit(shard(jax.vmap(sc.step))), jax.jit(shard(jax.vmap(sc.reset))),
+                   jax.jit(shard(jax.vmap(sc.positions))), jax.jit(shard(jax.vmap(sc.fallback_action))))
 
 
 class ClosedLoop:
     """Batched closed-loop trials of one planner on one scenario."""
 
     def __init__(self, cfg: ScenarioConfig, model: IntentModel, spec: PlannerSpec,
-                 search_workers: int = SEARCH_WORKERS):
+                 search_workers: int = SEARCH_WORKERS, devices=None):
+        """``devices``: the JAX devices the batched kernels split the trials over (default: every
+        local device; one device, no split)."""
         self.cfg, self.model, self.spec = cfg, model, spec
         self.search_workers = search_workers
         self.sc = sc = Scenario(cfg)
@@ -159,7 +169,7 @@ class ClosedLoop:
                              f"{self.M} maneuvers")
         self.fixed = jnp.bool_(belief is not None)
         self.target = jnp.full((self.M,), 1.0 / self.M) if belief is None else jnp.asarray(belief, jnp.float32)
-        self.kernels = _compiled(cfg)
+        self.kernels = _compiled(cfg, trial_mesh(devices))
         self.draws = agent_branch_draws(jax.random.PRNGKey(cfg.risk.seed), self.n, cfg.intent.max_branches,
                                         cfg.risk.samples)
         self._accel_rule = jax.jit(self._acceleration_rule)

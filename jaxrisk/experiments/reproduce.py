@@ -83,9 +83,11 @@ def _step(title: str):
 
 
 def reproduce(out: Path, trials: int | None = None, quick: bool = False,
-              figures: Path = Path("figures")) -> dict:
+              figures: Path = Path("figures"), backend=None) -> dict:
     """Run every step (module docstring); returns the timings (s) per step. ``quick``: the
-    ``QUICK`` settings (every stage smaller); ``trials`` overrides either's trial count."""
+    ``QUICK`` settings (every stage smaller); ``trials`` overrides either's trial count.
+    ``backend`` runs the closed-loop sweeps' chunks (``experiments.backends``; default: this
+    process)."""
     settings = QUICK if quick else FULL
     if trials is not None:
         settings = dataclasses.replace(settings, trials=trials)
@@ -115,7 +117,8 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
         model = intent_model(cfg, lib)
         n = settings.trials or cfg.experiment.trials
         specs = _table1_specs(name)
-        run_sweep(cfg, model, specs, trials=n, seed=cfg.experiment.seed, out_dir=out / name, resume=True)
+        run_sweep(cfg, model, specs, trials=n, seed=cfg.experiment.seed, out_dir=out / name, resume=True,
+                  backend=backend)
         ours = next(s for s in specs if s.name == "ours")
         data = load_row(out / name / "chunks" / ours.row)
         plot_trial(cfg, data, 0, ours.label, figures_dir / f"trial_{name}.png")
@@ -124,7 +127,7 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
         if name == "left_turn":
             t0 = _step("left_turn: risk-bound sweep (Fig. 5)")
             run_risk_sweep(cfg, model, PAPER_FIG5["risk_bound"], trials=n, seed=cfg.experiment.seed,
-                           out_dir=out / "risk_sweep", resume=True)
+                           out_dir=out / "risk_sweep", resume=True, backend=backend)
             shutil.copyfile(out / "risk_sweep" / "risk_sweep.png", figures_dir / "risk_sweep.png")
             timings["risk_sweep"] = time.perf_counter() - t0
 
