@@ -68,3 +68,24 @@ def probabilities(text: str) -> list[float]:
     if not values or not all(0.0 <= v <= 1.0 for v in values):  # NaN fails too
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers in [0, 1], got {text!r}")
     return values
+
+
+def split_spec(text: str) -> str:
+    """A track split: a test fraction in (0, 1) (``0.3``) or ``FOLD/FOLDS`` (``2/5``, 1 <= FOLD
+    <= FOLDS, FOLDS >= 2); returned as given (``jaxrisk.intent.windows.TrackSplit.parse``)."""
+    t = text.strip()
+    if "/" in t:
+        a, _, b = t.partition("/")
+        try:
+            ok = int(b) >= 2 and 1 <= int(a) <= int(b)
+        except ValueError:
+            ok = False
+    else:
+        try:
+            ok = 0.0 < float(t) < 1.0
+        except ValueError:
+            ok = False
+    if not ok:
+        raise argparse.ArgumentTypeError(f"expected a test fraction in (0, 1) such as 0.3, or FOLD/FOLDS "
+                                         f"such as 2/5, got {text!r}")
+    return t

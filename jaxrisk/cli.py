@@ -13,7 +13,7 @@ from pathlib import Path
 
 from . import argtypes
 from .config import ConfigError, load_config
-from .options import CovSource, SolverName, TrackFrame, values
+from .options import ClassWeight, CovSource, SolverName, TrackFrame, values
 
 BUILTIN_PLANNERS = ("ours", "ours_exact", "conservative", "risky", "acceleration_based")
 """The names of ``jaxrisk.experiments.planners.BUILTIN`` (a test keeps the two equal), here so
@@ -87,15 +87,38 @@ def _model(args, cfg):
     return intent_model(cfg, library_for(cfg, getattr(args, "pfts", None), getattr(args, "demos", None)))
 
 
+def _split(args):
+    """The ``--split`` of a command as a TrackSplit (None without one)."""
+    if not getattr(args, "split", None):
+        return None
+    from .intent.windows import TrackSplit
+
+    return TrackSplit.parse(args.split, args.split_seed)
+
+
+def _require_tracks_for_split(args, command: str) -> None:
+    if getattr(args, "split", None) and not args.tracks:
+        raise SystemExit(f"jaxrisk {command}: --split needs --tracks")
+
+
 def _cmd_fit(args) -> int:
+    import time
+
     from .intent.from_config import library_for, library_from_tracks
     from .intent.tubes import save_library
 
+    _require_tracks_for_split(args, "fit")
     cfg = load_config(args.config)
-    lib = library_from_tracks(cfg, args.tracks, args.frame) if args.tracks else library_for(cfg, None, args.demos)
+    t0 = time.perf_counter()
+    if args.tracks:
+        lib = library_from_tracks(cfg, args.tracks, args.frame, _split(args))
+    else:
+        lib = library_for(cfg, None, args.demos)
     save_library(args.out, lib)
     print(f"wrote {args.out}: tubes {dict(zip(lib.names, map(int, lib.length)))} (clocks of "
-          f"{lib.control_period} s), covariance floor {lib.cov_floor} m^2")
+          f"{lib.control_period} s), covariance floor {lib.cov_floor} m^2, frame "
+          f"{lib.frame or '?'}, travel direction ({lib.travel_axis[0]:+.2f}, {lib.travel_axis[1]:+.2f}); "
+          f"fitted on {lib.source} in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -163,13 +186,15 @@ def _cmd_plot_trial(args) -> int:
 
 def _cmd_intent(args) -> int:
     from .experiments.intent_eval import evaluate, summary_line
-    from .intent.from_config import library_from_tracks
-    from .intent.tubes import load_library
+    from .intent.from_config import library_from_tracks, load_checked_library
 
     cfg = load_config(args.config)
+    if not cfg.simulated:
+        raise SystemExit(f"jaxrisk intent: config {cfg.name!r} is of kind 'recorded'; its protocols need the "
+                         "simulator. Score recorded tracks with jaxrisk evaluate --tracks")
     lib, source = None, "demonstrations"
     if args.pfts:
-        lib, source = load_library(args.pfts), str(args.pfts)
+        lib, source = load_checked_library(cfg, args.pfts), str(args.pfts)
     elif args.tracks:
         lib, source = library_from_tracks(cfg, args.tracks, args.frame), str(args.tracks)
     result = evaluate(cfg, cov_source=args.likelihood_cov, seed=args.seed, lib=lib, source=source)
@@ -194,10 +219,11 @@ def _cmd_refine(args) -> int:
     import numpy as np
 
     from .experiments.refine_report import config_demos, run_refine_report
-    from .intent.from_config import demos_from_tracks, fit_library, horizon_periods
+    from .intent.from_config import (fit_library, horizon_periods, load_checked_library,
+                                     read_config_tracks, split_track_set)
     from .intent.refine import refine
-    from .intent.tubes import load_library, save_library
-    from .intent.windows import make_windows, split_groups
+    from .intent.tubes import save_library
+    from .intent.windows import TrackSplit, make_windows, split_groups, split_tracks
     from .world.demos import load_demonstrations
 
     if args.report:
@@ -205,33 +231,95 @@ def _cmd_refine(args) -> int:
         return 0
     if not args.config or not args.out:
         raise SystemExit("jaxrisk refine: --config and --out are required without --report")
+    _require_tracks_for_split(args, "refine")
     cfg = load_config(args.config)
     e, i = cfg.experiment, cfg.intent
     if args.tracks:
-        demos = demos_from_tracks(cfg, args.tracks, args.frame)
-    elif args.demos:
-        demos = load_demonstrations(args.demos)
+        tracks = split_track_set(read_config_tracks(cfg, args.tracks, args.frame), _split(args), "train")
+        labelled = np.flatnonzero(tracks.demos.maneuver >= 0)
+        if labelled.size < len(tracks.demos.lengths):
+            print(f"{args.tracks}: {len(tracks.demos.lengths) - labelled.size} unlabelled track(s) "
+                  "not used (refinement needs the true maneuver)", file=sys.stderr)
+        demos = tracks.demos.subset(labelled)
+        source = str(args.tracks) + (f" (training part: {_split(args).describe()})" if args.split else "")
+        # Stratified by label, so a rare maneuver has validation tracks too.
+        train_idx, val_idx = split_tracks(demos.seeds, demos.maneuver,
+                                          TrackSplit(test_fraction=args.val_fraction, seed=args.seed))
     else:
-        demos = config_demos(cfg, e.demo_seed, e.demos_per_maneuver, None)
-    lib = load_library(args.library) if args.library else fit_library(cfg, demos)
+        demos = load_demonstrations(args.demos) if args.demos else config_demos(
+            cfg, e.demo_seed, e.demos_per_maneuver, None)
+        source = str(args.demos) if args.demos else "generated demonstrations"
+        train_idx, val_idx = split_groups(np.arange(len(demos.lengths)), args.val_fraction, args.seed)
+    if args.library:
+        lib, what = load_checked_library(cfg, args.library), str(args.library)
+    else:
+        lib, what = fit_library(cfg, demos, source=source), f"fitted on {source}"
     w, h = i.window, horizon_periods(cfg)
-    train_idx, val_idx = split_groups(np.arange(len(demos.lengths)), args.val_fraction, args.seed)
     train = make_windows(demos.subset(train_idx), w, h, args.stride)
     val = make_windows(demos.subset(val_idx), w, h, args.stride)
-    refined, report = refine(lib, train, val, steps=args.steps, lr=args.lr, seed=args.seed,
-                             patience=args.patience, successors=list(i.successors),
-                             init_switch_prob=i.switch_prob, scheme=i.scheme,
-                             batch_size=args.batch_size, eval_every=args.eval_every)
+    try:
+        refined, report = refine(
+            lib, train, val, steps=args.steps, lr=args.lr, seed=args.seed, patience=args.patience,
+            successors=list(i.successors),
+            init_switch_prob=i.switch_prob if lib.switch_prob is None else lib.switch_prob,
+            scheme=i.scheme, batch_size=args.batch_size, eval_every=args.eval_every,
+            class_weight=args.class_weight)
+    except ValueError as err:
+        raise ValueError(f"refining the library {what}: {err}") from None
+    refined = refined.replace(source=f"{lib.source}; refined on {source}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_library(out, refined)
     sidecar = out.with_suffix(".json")
     sidecar.write_text(json.dumps(report.summary(), indent=2))
-    print(f"wrote {out} (refined library) and {sidecar} (report: temperature "
-          f"{report.temperature:.3f}, switch_prob {report.switch_prob:.4f}); validation "
-          f"objective {report.val_loss[0]:.4f} -> {report.val_loss.min():.4f} at step "
-          f"{report.best_step}; {report.steps_per_s:.1f} steps/s, "
-          f"{report.windows_per_s:.0f} windows/s")
+    counts = ", ".join(f"{n} {c}" for n, c in zip(lib.names, report.class_counts))
+    tl = report.train_loss
+    first, last = float(np.mean(tl[: args.eval_every])), float(np.mean(tl[-args.eval_every:]))
+    acc, bal = report.val_accuracy, report.val_balanced_accuracy
+    print(f"wrote {out} (refined library: temperature {report.temperature:.3f}, switch_prob "
+          f"{report.switch_prob:.4f}, carried by --pfts into intent, sweep and evaluate) and {sidecar} (report)\n"
+          f"  training windows: {counts}; class weight {report.class_weight}\n"
+          f"  training objective (mini-batch mean of the first / last {args.eval_every} steps) "
+          f"{first:.4f} -> {last:.4f}\n"
+          f"  validation objective {report.val_loss[0]:.4f} -> {report.val_loss.min():.4f} (best, step "
+          f"{report.best_step}); validation accuracy {acc[0]:.3f} -> {acc[1]:.3f}, balanced accuracy "
+          f"{bal[0]:.3f} -> {bal[1]:.3f}\n"
+          f"  {report.stop_text()}; {report.steps_per_s:.1f} steps/s, {report.windows_per_s:.0f} windows/s")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from .experiments.evaluate import evaluate_tracks, summary_line, write_evaluation
+    from .intent.from_config import (fit_library, load_checked_library, read_config_tracks,
+                                     split_track_set)
+
+    cfg = load_config(args.config)
+    split = _split(args)
+    every = read_config_tracks(cfg, args.tracks, args.frame)
+    if split is not None:
+        if args.train_tracks:
+            raise SystemExit("jaxrisk evaluate: give either --split or --train-tracks, not both")
+        train, test = split_track_set(every, split, "train"), split_track_set(every, split, "test")
+        train_what = f"{args.tracks} (training part: {split.describe()})"
+    else:
+        test = every
+        train = read_config_tracks(cfg, args.train_tracks, args.frame) if args.train_tracks else None
+        train_what = str(args.train_tracks)
+    if args.pfts:
+        lib, what = load_checked_library(cfg, args.pfts), str(args.pfts)
+    elif train is not None:
+        import numpy as np
+
+        labelled = np.flatnonzero(train.demos.maneuver >= 0)
+        lib = fit_library(cfg, train.demos.subset(labelled), source=train_what)
+        what = f"fitted on {train_what}"
+    else:
+        raise SystemExit("jaxrisk evaluate: give --pfts, or training tracks (--train-tracks or --split) to fit on")
+    result = evaluate_tracks(cfg, lib, test, train, library=what,
+                             split=None if split is None else split.as_dict())
+    paths = write_evaluation(result, args.out, args.figure)
+    print(summary_line(result))
+    print(f"wrote {paths['json']}, {paths['markdown']} and {paths['figure']}")
     return 0
 
 
@@ -288,12 +376,31 @@ def _add_sweep_commands(sub) -> None:
         s.set_defaults(func=func)
 
 
+TRACKS_HELP = "recorded tracks CSV (track_id,t,x,y,label[,scene][,event_t])"
+
+
+def _add_frame(s) -> None:
+    s.add_argument("--frame", default=None, choices=values(TrackFrame),
+                   help="coordinates of --tracks: world (estimate each scene's road axis and turn the "
+                   "tracks into its road frame), road (x along the road, y lateral, left = +y) or scenario "
+                   "(the simulator's world frame, as is); default: recorded.frame for a config of kind "
+                   "recorded, scenario otherwise")
+
+
+def _add_split(s, what: str) -> None:
+    s.add_argument("--split", type=argtypes.split_spec, default=None, metavar="FRACTION|FOLD/FOLDS",
+                   help=f"split --tracks by track, stratified by label: a test fraction (0.3) or fold FOLD "
+                   f"of FOLDS (2/5) as test; {what}")
+    s.add_argument("--split-seed", type=int, default=0, help="seed of --split (default 0)")
+
+
 def _add_intent_commands(sub) -> None:
     s = sub.add_parser("fit", help="learn flow tubes (Alg. 1) from demonstrations or recorded tracks")
     s.add_argument("--config", required=True)
     s.add_argument("--demos", default=None, help="demonstrations .npz (default: generate them)")
-    s.add_argument("--tracks", default=None, help="recorded tracks CSV (track_id,t,x,y,label)")
-    s.add_argument("--frame", default=TrackFrame.WORLD, choices=values(TrackFrame))
+    s.add_argument("--tracks", default=None, help=TRACKS_HELP)
+    _add_frame(s)
+    _add_split(s, "fit on the training part")
     s.add_argument("--out", required=True)
     s.set_defaults(func=_cmd_fit)
 
@@ -301,7 +408,7 @@ def _add_intent_commands(sub) -> None:
     s.add_argument("--config", required=True, help="scenario TOML")
     s.add_argument("--pfts", default=None, help="tube library .npz (default: fit the config's demonstrations)")
     s.add_argument("--tracks", default=None, help="fit the tubes on recorded tracks CSV (track_id,t,x,y,label)")
-    s.add_argument("--frame", default=TrackFrame.WORLD, choices=values(TrackFrame), help="coordinates of --tracks")
+    _add_frame(s)
     s.add_argument("--out", required=True, help="directory for intent.json")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--likelihood-cov", default=CovSource.DISPLACEMENT, choices=values(CovSource))
@@ -313,11 +420,14 @@ def _add_intent_commands(sub) -> None:
     s.add_argument("--out", help="refined library (.npz); the report goes next to it (.json)")
     s.add_argument("--demos", default=None, help="demonstrations .npz (default: generate the "
                    "config's demo_seed demonstrations)")
-    s.add_argument("--tracks", default=None, help="recorded tracks CSV (track_id,t,x,y,label) "
-                   "instead of demonstrations")
-    s.add_argument("--frame", default=TrackFrame.WORLD, choices=values(TrackFrame), help="coordinates of --tracks")
+    s.add_argument("--tracks", default=None, help=TRACKS_HELP + " instead of demonstrations")
+    _add_frame(s)
+    _add_split(s, "refine on the training part")
     s.add_argument("--pfts", "--library", dest="library", default=None,
                    help="start from this library .npz (default: fit the demonstrations or tracks)")
+    s.add_argument("--class-weight", default=ClassWeight.BALANCED, choices=values(ClassWeight),
+                   help="weight training windows so that every maneuver counts the same (balanced, the "
+                   "default) or equally (none)")
     s.add_argument("--steps", type=argtypes.positive_int, default=600)
     s.add_argument("--lr", type=argtypes.positive_float, default=0.05)
     s.add_argument("--seed", type=int, default=0)
@@ -331,6 +441,21 @@ def _add_intent_commands(sub) -> None:
     s.add_argument("--figures", default="figures", help="with --report: figure directory")
     s.add_argument("--quick", action="store_true", help="with --report: a small smoke run")
     s.set_defaults(func=_cmd_refine)
+
+    s = sub.add_parser("evaluate", help="score a tube library on recorded test tracks (eval.json, eval.md, "
+                       "eval.png): accuracy, balanced accuracy, recall, confusion, accuracy against time, "
+                       "ADE/FDE/NLL/Brier against constant velocity and a threshold baseline")
+    s.add_argument("--config", required=True, help="scenario or recorded-data TOML (e.g. gps_lane_changes)")
+    s.add_argument("--tracks", required=True, help=TRACKS_HELP + ": the test tracks (with --split: "
+                   "the file to split)")
+    s.add_argument("--train-tracks", default=None, help="training tracks CSV: fit the tubes on it (without "
+                   "--pfts) and the threshold baseline")
+    s.add_argument("--pfts", default=None, help="tube library .npz to score (default: fit on the training tracks)")
+    _add_frame(s)
+    _add_split(s, "score the test part, fit on the rest")
+    s.add_argument("--out", required=True, help="directory for eval.json, eval.md and eval.png")
+    s.add_argument("--figure", default=None, help="write the figure here instead of OUT/eval.png")
+    s.set_defaults(func=_cmd_evaluate)
 
 
 def _gps_root(args) -> Path:

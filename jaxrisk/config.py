@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
-from .options import Reference, ScenarioKind, Scheme, SolverName, TubeFrame, values
+from .options import Reference, ScenarioKind, Scheme, SolverName, TrackFrame, TubeFrame, values
 
 
 class ConfigError(ValueError):
@@ -138,7 +138,9 @@ class IntentConfig:
     horizon_s: float = _positive(4.8)
     max_branches: int = _f(16, 1, 4096)
     successors: tuple[str, ...] = ("forward", "hold")
-    frame: TubeFrame = TubeFrame.START  # "cruise": lane change only
+    frame: TubeFrame = TubeFrame.START  # "cruise": lane change and recorded only
+    medoid_sample: int = _f(512, 2, 1_000_000, doc="exact medoid up to this many "
+                            "demonstrations of a maneuver, else the medoid of a seeded subset")
 
 
 @dataclass(frozen=True)
@@ -167,6 +169,21 @@ class ExperimentConfig:
 
 
 @dataclass(frozen=True)
+class RecordedConfig:
+    """Recorded tracks (kind ``recorded``, and ``jaxrisk fit|refine|evaluate --tracks`` of any
+    kind): how the CSV is read and how an evaluation scores it."""
+
+    frame: TrackFrame = TrackFrame.ROAD
+    max_gap_factor: float = _positive(3.0, "a step longer than this x the median is a gap")
+    stride: int = _f(1, 1, 1000, doc="control periods between evaluated windows")
+    event_min_lateral_m: float = _positive(1.75, "detected lane-line crossing: a track "
+                                           "whose lateral position moves at least this far")
+    threshold_candidates: int = _f(200, 2, 100_000, doc="thresholds tried by the baseline")
+    val_fraction: float = _f(0.2, 0.0, 1.0, lo_open=True, hi_open=True,
+                             doc="refinement: validation share of the training tracks")
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
     name: str
     kind: ScenarioKind
@@ -179,10 +196,16 @@ class ScenarioConfig:
     experiment: ExperimentConfig = ExperimentConfig()
     left_turn: LeftTurnConfig | None = None
     lane_change: LaneChangeConfig | None = None
+    recorded: RecordedConfig = RecordedConfig()
 
     @property
-    def geometry(self) -> LeftTurnConfig | LaneChangeConfig:
-        return self.left_turn if self.kind == "left_turn" else self.lane_change
+    def geometry(self) -> LeftTurnConfig | LaneChangeConfig | None:
+        return {"left_turn": self.left_turn, "lane_change": self.lane_change}.get(self.kind)
+
+    @property
+    def simulated(self) -> bool:
+        """A simulator scenario (kinds left_turn and lane_change), not kind ``recorded``."""
+        return self.kind != ScenarioKind.RECORDED
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -278,11 +301,21 @@ def _require(cond: bool, message: str):
         raise ConfigError(message)
 
 
+SIMULATOR_MANEUVERS = {"left_turn": ("forward", "slow_down"),
+                       "lane_change": ("keep_lane", "change_left", "change_right")}
+"""The maneuver names the simulator's driver models implement, per scenario kind."""
+
+
 def _validate(cfg: ScenarioConfig) -> None:
     """Cross-field checks that single-field ranges cannot express."""
-    _require(cfg.geometry is not None, f"[{cfg.kind}] table is required for kind = {cfg.kind!r}")
-    other = "lane_change" if cfg.kind == "left_turn" else "left_turn"
-    _require(getattr(cfg, other) is None, f"[{other}] table is not allowed for kind = {cfg.kind!r}")
+    if cfg.kind == ScenarioKind.RECORDED:
+        for other in ("left_turn", "lane_change"):
+            _require(getattr(cfg, other) is None,
+                     f"[{other}] table is not allowed for kind = 'recorded' (no world is simulated)")
+    else:
+        _require(cfg.geometry is not None, f"[{cfg.kind}] table is required for kind = {cfg.kind!r}")
+        other = "lane_change" if cfg.kind == "left_turn" else "left_turn"
+        _require(getattr(cfg, other) is None, f"[{other}] table is not allowed for kind = {cfg.kind!r}")
     a = cfg.agents
     _require(a.count <= a.max_count, f"agents.count = {a.count} must be <= agents.max_count = {a.max_count}")
     _require(len(a.maneuver_probs) == len(a.maneuvers),
@@ -291,9 +324,21 @@ def _validate(cfg: ScenarioConfig) -> None:
         _require(0.0 <= p <= 1.0, f"agents.maneuver_probs[{i}] = {p} must be in [0, 1]")
     _require(abs(sum(a.maneuver_probs) - 1.0) < 1e-6, f"agents.maneuver_probs sums to {sum(a.maneuver_probs)}, not 1")
     _require(len(set(a.maneuvers)) == len(a.maneuvers), "agents.maneuvers has duplicates")
-    expected = {"left_turn": ("forward", "slow_down"),
-                "lane_change": ("keep_lane", "change_left", "change_right")}[cfg.kind]
-    _require(a.maneuvers == expected, f"agents.maneuvers = {list(a.maneuvers)} must be {list(expected)} for {cfg.kind}")
+    _require(len(a.maneuvers) >= 2, f"agents.maneuvers = {list(a.maneuvers)} needs at least two maneuvers")
+    for k, name in enumerate(a.maneuvers):
+        _require(bool(name.strip()) and name != "hold" and "," not in name,
+                 f"agents.maneuvers[{k}] = {name!r} must be a non-empty name other than 'hold', without commas")
+    i = cfg.intent
+    _require(len(i.successors) == len(a.maneuvers),
+             f"intent.successors has {len(i.successors)} entries for {len(a.maneuvers)} maneuvers")
+    for k, s in enumerate(i.successors):
+        _require(s in a.maneuvers or s == "hold", f"intent.successors[{k}] = {s!r} is not a maneuver or 'hold'")
+    if cfg.kind == ScenarioKind.RECORDED:
+        # Recorded data: any maneuver names; nothing is simulated or planned.
+        return
+    expected = SIMULATOR_MANEUVERS[cfg.kind]
+    _require(a.maneuvers == expected, f"agents.maneuvers = {list(a.maneuvers)} must be {list(expected)} for "
+             f"{cfg.kind} (the simulator's driver models; recorded data with other maneuvers: kind = 'recorded')")
     e = cfg.ego
     ego_expected = {"left_turn": ("stop", "turn"),
                     "lane_change": ("keep_lane", "change_left", "change_right")}[cfg.kind]
@@ -305,11 +350,7 @@ def _validate(cfg: ScenarioConfig) -> None:
     _require(e.fallback_action in e.actions, f"ego.fallback_action = {e.fallback_action!r} must be one of {list(e.actions)}")
     i = cfg.intent
     _require(i.frame == "start" or cfg.kind == "lane_change",
-             f"intent.frame = 'cruise' needs a straight road (kind lane_change), not {cfg.kind}")
-    _require(len(i.successors) == len(a.maneuvers),
-             f"intent.successors has {len(i.successors)} entries for {len(a.maneuvers)} maneuvers")
-    for k, s in enumerate(i.successors):
-        _require(s in a.maneuvers or s == "hold", f"intent.successors[{k}] = {s!r} is not a maneuver or 'hold'")
+             f"intent.frame = 'cruise' needs a straight road (kind lane_change or recorded), not {cfg.kind}")
     h_steps = round(i.horizon_s / cfg.world.control_period_s)
     _require(h_steps >= cfg.planner.horizon * cfg.planner.decision_clocks,
              f"intent.horizon_s = {i.horizon_s} covers {h_steps} control periods, fewer than "

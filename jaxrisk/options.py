@@ -17,8 +17,12 @@ class Option(StrEnum):
 
 
 class ScenarioKind(Option):
+    """The simulator's scenarios, and ``recorded``: a config for recorded tracks only (its
+    own maneuver names and successors; no world to simulate)."""
+
     LEFT_TURN = "left_turn"
     LANE_CHANGE = "lane_change"
+    RECORDED = "recorded"
 
 
 class Scheme(Option):
@@ -37,10 +41,22 @@ class TubeFrame(Option):
 
 
 class TrackFrame(Option):
-    """Coordinates of a recorded tracks CSV: world x/y, or along-road / lateral offset."""
+    """Coordinates of a recorded tracks CSV (:mod:`jaxrisk.data.tracks`): ``world`` (a fixed
+    plane; each scene's road axis is estimated and the tracks are turned into its road
+    frame), ``road`` (already along-road / lateral offset, left = +y), ``scenario`` (a
+    simulator scenario's own world frame, used as they are)."""
 
     WORLD = "world"
     ROAD = "road"
+    SCENARIO = "scenario"
+
+
+class ClassWeight(Option):
+    """Weights of the training windows in refinement: equal, or inversely proportional to
+    the frequency of their true maneuver (each maneuver weighs the same in total)."""
+
+    NONE = "none"
+    BALANCED = "balanced"
 
 
 class CovSource(Option):

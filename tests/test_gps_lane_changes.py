@@ -181,7 +181,7 @@ def test_real_keep_lane_windows_avoid_annotations(all_windows):
 @real_data
 def test_real_convert_round_trip(tmp_path):
     result = gps.convert(ROOT, tmp_path)
-    assert set(result.paths) == {"train"} | {f"test_{r}" for r in gps.RECEIVERS}
+    assert set(result.paths) == {"train", "test"} | {f"test_{r}" for r in gps.RECEIVERS}
     assert "change_left" in result.text
     for name, trips, receivers in [("train", (1, 2), None), ("test_P20", (3,), ("P20",))]:
         expected = gps.load_windows(ROOT, trips, receivers).demos

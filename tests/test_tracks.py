@@ -46,7 +46,7 @@ def test_resampling_matches_hand_computed_interpolation(tmp_path):
     np.testing.assert_array_equal(demos.positions[0, 3:], np.repeat(demos.positions[0, 2:3], 6, 0))
     assert demos.positions.dtype == np.float32 and demos.positions.shape == (2, 9, 2)
     assert demos.lengths.dtype == np.int32 and demos.seeds.dtype == np.int64
-    assert demos.frame == "world" and demos.control_period == 0.5
+    assert demos.frame == "scenario" and demos.control_period == 0.5
     assert demos.maneuver_names == NAMES
 
 

@@ -413,12 +413,19 @@ def format_summary(summary: dict) -> str:
 
 
 def write_windows_csv(path: str | Path, windows: GpsWindows) -> None:
-    """Write windows in the generic ``track_id,t,x,y,label`` format (t on the recording clock)."""
-    write_tracks_csv(path, windows.demos, t_start=windows.meta.t_start)
+    """Write windows in the generic ``track_id,t,x,y,label,scene,event_t`` format (t on the
+    recording clock; scene ``trip T <receiver>``; event_t the annotated t_lc of lane-change
+    windows, empty for keep_lane)."""
+    meta = windows.meta
+    event = np.where(meta.t_event_index >= 0,
+                     meta.t_start + meta.t_event_index * windows.demos.control_period, np.nan)
+    scene = [f"trip {t} {RECEIVERS[r]}" for t, r in zip(meta.trip, meta.receiver)]
+    write_tracks_csv(path, windows.demos, t_start=meta.t_start, scene=scene, event_t=event)
 
 
 def convert(root: str | Path, out_dir: str | Path, **window_options) -> Conversion:
-    """Write ``train.csv`` (trips 1-2, all receivers) and ``test_<receiver>.csv`` (trip 3).
+    """Write ``train.csv`` (trips 1-2, all receivers), ``test.csv`` (trip 3, all receivers)
+    and ``test_<receiver>.csv`` (trip 3, one receiver each).
 
     ``window_options`` are :func:`load_windows`' keyword arguments. Read the CSVs back with
     ``read_tracks(path, control_period=..., maneuver_names=MANEUVER_NAMES, frame="road",
@@ -426,7 +433,7 @@ def convert(root: str | Path, out_dir: str | Path, **window_options) -> Conversi
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = {"train": (TRAIN_TRIPS, RECEIVERS)}
+    jobs = {"train": (TRAIN_TRIPS, RECEIVERS), "test": ((TEST_TRIP,), RECEIVERS)}
     jobs.update({f"test_{r}": ((TEST_TRIP,), (r,)) for r in RECEIVERS})
     paths, summary, texts = {}, {}, []
     for name, (trips, receivers) in jobs.items():

@@ -10,9 +10,28 @@ README snippet (paste as is)::
 
   One row per observed position: ``track_id`` (integer), ``t`` (s, any sampling rate,
   strictly increasing within a track), ``x`` and ``y`` (m), ``label`` (a maneuver name,
-  the same on every row of a track; empty for an unlabelled track). Extra columns are
-  ignored; rows of different tracks may interleave. With ``frame="road"`` x is the
-  distance along the road and y the lateral offset (left = +y). Each track is resampled
+  the same on every row of a track; empty for an unlabelled track). Optional columns:
+  ``scene`` (any text, the same on every row of a track: tracks recorded on one road, e.g.
+  one recording of a highway; empty = one common scene) and ``event_t`` (s, on the clock of
+  ``t``, the same on every row of a track or empty: an annotated event such as the moment
+  the vehicle crosses the lane line). Other columns are ignored; rows of different tracks
+  may interleave.
+
+Frames (``frame=``, :class:`jaxrisk.options.TrackFrame`):
+
+- ``"road"``: x is the distance along the road, y the lateral offset (left = +y); used as is.
+- ``"world"``: x, y in a fixed plane (e.g. projected GPS). Per scene, the road axis is the
+  principal direction of the tracks' displacements (first to last point; an unsigned
+  line, so one scene may hold both directions of a road), and each track is turned into
+  the road frame of its own direction of travel along that line: x along its travel, y to
+  its left, about the scene's centroid. The result is in the road frame. A scene whose
+  displacements are not along one line (the axis carries less than ``STRAIGHT_SHARE`` of
+  their squared length, e.g. an intersection) is reported in ``TrackSet.scene_axes``;
+  give each approach road its own scene.
+- ``"scenario"``: a simulator scenario's own world frame (e.g. the left turn, whose agent
+  drives along -y); used as is.
+
+Each track is resampled
   by linear interpolation onto the control-period grid from its first to its last
   timestamp; tracks with gaps, duplicated or decreasing timestamps, NaN/inf/empty
   values, unknown or mixed labels, or fewer than ``min_length`` resampled points are
@@ -41,7 +60,9 @@ from ..options import TrackFrame, values
 from ..world.demos import Demonstrations
 
 COLUMNS = ("track_id", "t", "x", "y", "label")
+OPTIONAL_COLUMNS = ("scene", "event_t")
 FRAMES = values(TrackFrame)
+STRAIGHT_SHARE = 0.8
 
 # A grid point this far (in control periods) past a track's last timestamp still counts,
 # so tracks written at exact multiples of the period survive decimal rounding in the file.
@@ -71,6 +92,53 @@ class _RawTrack(NamedTuple):
     x: list[float]
     y: list[float]
     labels: list[str]
+    scenes: list[str]
+    events: list[str]
+
+
+class TrackInfo(NamedTuple):
+    """Per-track metadata aligned with the demonstrations of a :class:`TrackSet`.
+
+    Fields:
+      scene:   (N,) str (object array), the track's ``scene`` ("" without the column).
+      t_start: (N,) float64, time (s) of the track's first point, on the file's clock.
+      event_s: (N,) float64, ``event_t`` - t_start (s since the track's start); NaN: none.
+      axis:    (N, 2) float64, the world direction that became the track's +x (frame
+               "world"); (1, 0) for frames "road" and "scenario", which are not turned.
+    """
+
+    scene: np.ndarray
+    t_start: np.ndarray
+    event_s: np.ndarray
+    axis: np.ndarray
+
+
+class SceneAxis(NamedTuple):
+    """The road axis of one scene (frame "world"): ``axis`` (2,) unit world direction,
+    ``share`` (fraction of the displacements' squared length along it), ``tracks`` (count)
+    and ``reversed`` (tracks travelling along -axis)."""
+
+    axis: tuple[float, float]
+    share: float
+    tracks: int
+    reversed: int
+
+
+class TrackSet(NamedTuple):
+    """Result of :func:`read_track_set`: ``demos``, ``issues`` (skipped tracks), ``info``
+    (:class:`TrackInfo`), ``scene_axes`` (scene -> :class:`SceneAxis`, frame "world" only)
+    and ``path``."""
+
+    demos: Demonstrations
+    issues: list[TrackIssue]
+    info: TrackInfo
+    scene_axes: dict
+    path: Path
+
+    def subset(self, idx) -> "TrackSet":
+        idx = np.asarray(idx)
+        return self._replace(demos=self.demos.subset(idx),
+                             info=TrackInfo(*(np.asarray(f)[idx] for f in self.info)))
 
 
 def _float_cell(cell: str, path: Path, line: int, column: str) -> float:
@@ -103,8 +171,8 @@ def _parse(path: Path) -> dict[int, _RawTrack]:
                 f"{path}: line 1 (header): missing column(s) {', '.join(missing)}; "
                 f"expected {','.join(COLUMNS)}, found {','.join(names)}"
             )
-        col = {c: names.index(c) for c in COLUMNS}
-        width = max(col.values()) + 1
+        col = {c: names.index(c) for c in COLUMNS + OPTIONAL_COLUMNS if c in names}
+        width = max(col[c] for c in COLUMNS) + 1
         for row in reader:
             line = reader.line_num
             if not any(cell.strip() for cell in row):
@@ -120,11 +188,14 @@ def _parse(path: Path) -> dict[int, _RawTrack]:
                 raise TrackFormatError(
                     f"{path}: line {line}, column 'track_id': {tid_text!r} is not an integer"
                 ) from None
-            raw = tracks.setdefault(tid, _RawTrack([], [], [], [], []))
+            raw = tracks.setdefault(tid, _RawTrack([], [], [], [], [], [], []))
             raw.lines.append(line)
             for c in ("t", "x", "y"):
                 getattr(raw, c).append(_float_cell(row[col[c]], path, line, c))
             raw.labels.append(row[col["label"]].strip())
+            optional = lambda c: row[col[c]].strip() if c in col and col[c] < len(row) else ""
+            raw.scenes.append(optional("scene"))
+            raw.events.append(optional("event_t"))
     return tracks
 
 
@@ -179,6 +250,69 @@ def _label_problems(labels: list[str], name_to_index: dict[str, int]) -> tuple[l
     return [], name_to_index[label]
 
 
+def _constant(values_: list[str], what: str) -> tuple[list[str], str]:
+    distinct = sorted(set(values_))
+    if len(distinct) > 1:
+        shown = ", ".join(repr(v) for v in distinct[:_MAX_LINES_QUOTED])
+        return [f"mixed {what} values within the track ({shown}; empty = none)"], ""
+    return [], distinct[0]
+
+
+def _event_problems(events: list[str], t: np.ndarray) -> tuple[list[str], float]:
+    problems, text = _constant(events, "event_t")
+    if problems or not text:
+        return problems, math.nan
+    try:
+        value = float(text)
+    except ValueError:
+        return [f"event_t {text!r} is not a number"], math.nan
+    if not (math.isfinite(value) and t[0] <= value <= t[-1]):
+        return [f"event_t={value:g} s lies outside the track ({t[0]:g} .. {t[-1]:g} s)"], math.nan
+    return [], value - float(t[0])
+
+
+def scene_axis(displacements: np.ndarray) -> tuple[np.ndarray, float]:
+    """The principal (unsigned) direction of (N, 2) displacements, pointed along most of
+    them, and the share of their squared length along it: ((2,) unit, float)."""
+    d = np.asarray(displacements, np.float64)
+    scatter = d.T @ d
+    total = float(np.trace(scatter))
+    if not total > 0:
+        return np.array([1.0, 0.0]), 1.0
+    evals, evecs = np.linalg.eigh(scatter)
+    u = evecs[:, -1]
+    if np.sum(np.sign(d @ u)) < 0 or (np.sum(np.sign(d @ u)) == 0 and u[np.argmax(np.abs(u))] < 0):
+        u = -u
+    return u, float(evals[-1] / total)
+
+
+def to_road_frame(points: Sequence[np.ndarray], scenes: Sequence[str]):
+    """World-frame tracks into per-scene road frames (module docstring, frame "world").
+
+    Returns (tracks: list of (K_n, 2) float64, axis (N, 2): each track's +x in the world,
+    scene_axes: dict scene -> SceneAxis).
+    """
+    scenes = np.asarray(scenes, dtype=object)
+    out: list[np.ndarray] = [np.empty((0, 2))] * len(points)
+    axis = np.zeros((len(points), 2))
+    scene_axes = {}
+    for scene in sorted(set(scenes.tolist())):
+        rows = np.flatnonzero(scenes == scene)
+        disp = np.stack([points[n][-1] - points[n][0] for n in rows])
+        u, share = scene_axis(disp)
+        centre = np.concatenate([points[n] for n in rows]).mean(0)
+        sign = np.where(disp @ u < 0, -1.0, 1.0)
+        for n, s_n in zip(rows, sign):
+            a = s_n * u
+            left = np.array([-a[1], a[0]])
+            rel = points[n] - centre
+            out[n] = np.stack([rel @ a, rel @ left], -1)
+            axis[n] = a
+        scene_axes[scene] = SceneAxis((float(u[0]), float(u[1])), share, len(rows),
+                                      int((sign < 0).sum()))
+    return out, axis, scene_axes
+
+
 def resample(t: np.ndarray, xy: np.ndarray, control_period: float) -> np.ndarray:
     """Linear interpolation of one track onto ``t[0] + k * control_period``.
 
@@ -209,29 +343,40 @@ def pad_tracks(tracks: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return positions, lengths
 
 
-def read_tracks(
+def read_tracks(path: str | Path, *, control_period: float, maneuver_names: Sequence[str],
+                frame: str = "scenario", min_length: int, max_gap_factor: float = 3.0,
+                max_gap_s: float | None = None) -> tuple[Demonstrations, list[TrackIssue]]:
+    """(demos, issues) of :func:`read_track_set` (same arguments)."""
+    got = read_track_set(path, control_period=control_period, maneuver_names=maneuver_names,
+                         frame=frame, min_length=min_length, max_gap_factor=max_gap_factor,
+                         max_gap_s=max_gap_s)
+    return got.demos, got.issues
+
+
+def read_track_set(
     path: str | Path,
     *,
     control_period: float,
     maneuver_names: Sequence[str],
-    frame: str = "world",
+    frame: str = "scenario",
     min_length: int,
     max_gap_factor: float = 3.0,
     max_gap_s: float | None = None,
-) -> tuple[Demonstrations, list[TrackIssue]]:
-    """Read a ``track_id,t,x,y,label`` CSV file into demonstrations (see module docstring).
+) -> TrackSet:
+    """Read a ``track_id,t,x,y,label[,scene][,event_t]`` CSV file (see module docstring).
 
     Args:
       path: the CSV file.
       control_period: resampling step (s), > 0.
       maneuver_names: allowed labels; a track's ``maneuver`` is its index here.
-      frame: "world" (x, y in a fixed plane) or "road" (x along the road, y lateral).
+      frame: "world", "road" or "scenario" (module docstring).
       min_length: tracks with fewer resampled points are skipped (>= 1).
       max_gap_factor, max_gap_s: the gap rule of the module docstring.
 
     Returns:
-      (demos, issues): ``demos.seeds`` holds the track ids, tracks in order of first
-      appearance in the file; ``issues`` one :class:`TrackIssue` per skipped track.
+      :class:`TrackSet`: ``demos.seeds`` holds the track ids, tracks in order of first
+      appearance in the file; ``demos.frame`` is "road" for frames "world" and "road";
+      ``issues`` one :class:`TrackIssue` per skipped track.
 
     Raises:
       TrackFormatError: the file cannot be read, lacks a column, has a non-numeric cell
@@ -256,6 +401,9 @@ def read_tracks(
     kept: list[np.ndarray] = []
     maneuvers: list[int] = []
     seeds: list[int] = []
+    scenes: list[str] = []
+    starts: list[float] = []
+    events: list[float] = []
     issues: list[TrackIssue] = []
     for tid, raw in raw_tracks.items():
         lines = np.asarray(raw.lines)
@@ -266,6 +414,7 @@ def read_tracks(
             problems = [f"NaN, inf or empty t/x/y at line(s) {_quote_lines(lines[bad])}"]
         else:
             problems = _time_problems(t, lines, max_gap_factor, max_gap_s)
+        event = math.nan
         if not problems:
             points = resample(t, xy, control_period)
             if len(points) < min_length:
@@ -273,20 +422,31 @@ def read_tracks(
                     f"only {len(points)} point(s) after resampling to {control_period:g} s, "
                     f"fewer than min_length={min_length}"
                 )
+            event_problems, event = _event_problems(raw.events, t)
+            problems.extend(event_problems)
         label_problems, maneuver = _label_problems(raw.labels, name_to_index)
         problems.extend(label_problems)
+        scene_problems, scene = _constant(raw.scenes, "scene")
+        problems.extend(scene_problems)
         if problems:
             issues.append(TrackIssue(tid, "; ".join(problems)))
             continue
         kept.append(points)
         maneuvers.append(maneuver)
         seeds.append(tid)
+        scenes.append(scene)
+        starts.append(float(t[0]))
+        events.append(event)
 
     if not kept:
         detail = "; ".join(f"track {i.track_id}: {i.reason}" for i in issues[:_MAX_LINES_QUOTED])
         raise TrackFormatError(
             f"{path}: no usable track ({len(raw_tracks)} read)" + (f": {detail}" if detail else "")
         )
+    axis = np.tile([1.0, 0.0], (len(kept), 1))
+    scene_axes: dict = {}
+    if frame == TrackFrame.WORLD:
+        kept, axis, scene_axes = to_road_frame(kept, scenes)
     positions, lengths = pad_tracks(kept)
     demos = Demonstrations(
         positions=positions,
@@ -295,13 +455,16 @@ def read_tracks(
         seeds=np.asarray(seeds, dtype=np.int64),
         maneuver_names=names,
         control_period=float(control_period),
-        frame=frame,
+        frame=str(TrackFrame.ROAD if frame == TrackFrame.WORLD else TrackFrame(frame)),
     )
-    return demos, issues
+    info = TrackInfo(scene=np.asarray(scenes, dtype=object), t_start=np.asarray(starts),
+                     event_s=np.asarray(events, np.float64), axis=axis)
+    return TrackSet(demos, issues, info, scene_axes, path)
 
 
 def write_tracks_csv(path: str | Path, demos: Demonstrations,
-                     t_start: np.ndarray | None = None) -> None:
+                     t_start: np.ndarray | None = None, scene=None,
+                     event_t: np.ndarray | None = None) -> None:
     """Write demonstrations in the ``track_id,t,x,y,label`` format that :func:`read_tracks` reads.
 
     Args:
@@ -309,6 +472,9 @@ def write_tracks_csv(path: str | Path, demos: Demonstrations,
       demos: the tracks; ``seeds`` become track ids, rows beyond ``lengths`` are not written.
       t_start: (N,) float, time (s) of each track's first point; zeros when omitted.
         Row k of track n is at ``t_start[n] + k * demos.control_period``.
+      scene: (N,) values of a ``scene`` column (omitted when None).
+      event_t: (N,) float, time (s, the clock of ``t``) of each track's event, NaN for none;
+        an ``event_t`` column (omitted when None).
     """
     positions = np.asarray(demos.positions)
     lengths = np.asarray(demos.lengths)
@@ -319,13 +485,18 @@ def write_tracks_csv(path: str | Path, demos: Demonstrations,
         raise ValueError("demos.seeds must be distinct: they become track ids")
     if starts.shape != lengths.shape:
         raise ValueError(f"t_start must have shape {lengths.shape}, got {starts.shape}")
+    extra = (("scene",) if scene is not None else ()) + (("event_t",) if event_t is not None else ())
     with Path(path).open("w", newline="", encoding="utf-8") as handle:
         writer = csv.writer(handle, lineterminator="\n")
-        writer.writerow(COLUMNS)
+        writer.writerow(COLUMNS + extra)
         for n in range(len(lengths)):
             label = demos.maneuver_names[maneuver[n]] if maneuver[n] >= 0 else ""
             times = starts[n] + demos.control_period * np.arange(lengths[n])
+            tail = (() if scene is None else (str(scene[n]),)) + (
+                () if event_t is None else
+                ("" if not np.isfinite(event_t[n]) else repr(float(event_t[n])),))
             for k in range(lengths[n]):
                 # 9 significant digits round-trip any float32 exactly.
                 writer.writerow((int(seeds[n]), repr(float(times[k])),
-                                 f"{positions[n, k, 0]:.9g}", f"{positions[n, k, 1]:.9g}", label))
+                                 f"{positions[n, k, 0]:.9g}", f"{positions[n, k, 1]:.9g}", label)
+                                + tail)

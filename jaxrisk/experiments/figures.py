@@ -343,3 +343,59 @@ def plot_report(report: dict, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_evaluation(result: dict, path) -> None:
+    """eval.png of ``jaxrisk evaluate``: confusion matrix, accuracy against time since the
+    track's start and relative to its event, and the prediction error against the horizon
+    step (full-future windows) for the tubes and the constant-velocity baselines."""
+    names = result["settings"]["maneuvers"]
+    dt = result["settings"]["control_period_s"]
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4.3))
+    ax = axes[0]
+    conf = np.asarray(result["confusion"], np.float64)
+    rows = conf / np.maximum(conf.sum(1, keepdims=True), 1)
+    ax.imshow(rows, cmap="Blues", vmin=0, vmax=1)
+    for a in range(len(names)):
+        for b in range(len(names)):
+            ax.text(b, a, f"{rows[a, b]:.2f}\n({int(conf[a, b])})", ha="center", va="center",
+                    fontsize=8, color="white" if rows[a, b] > 0.6 else "black")
+    ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
+    ax.set_yticks(range(len(names)), names, fontsize=8)
+    ax.set(title=f"tubes: recall per maneuver\n(balanced accuracy {result['balanced_accuracy']:.3f})",
+           xlabel="predicted", ylabel="true")
+    curves = result["accuracy_by_time"]
+    for ax, key, xlabel in ((axes[1], "since_start", "time since track start (s)"),
+                            (axes[2], "relative_to_event", "time relative to the event (s)")):
+        c = curves[key]
+        if c["t_s"]:
+            ax.plot(c["t_s"], c["tubes"], "o-", ms=3, label="tubes")
+            if "threshold" in c:
+                ax.plot(c["t_s"], c["threshold"], "^--", ms=3, label="lateral-speed threshold")
+            ax.legend(fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "no event annotated or detected", ha="center", va="center",
+                    transform=ax.transAxes)
+        if key == "relative_to_event":
+            ev = curves["events"]
+            ax.axvline(0.0, color="0.5", lw=0.8)
+            title = f"accuracy around the event\n({ev['annotated']} annotated, {ev['detected']} detected)"
+        else:
+            title = "accuracy against time\n(every window)"
+        ax.set(title=title, xlabel=xlabel, ylabel="accuracy", ylim=(0, 1.02))
+    ax = axes[3]
+    steps = result["error_by_step_m"]
+    t = dt * np.arange(1, len(steps["tubes"]) + 1)
+    for key, label, style in (("tubes", "tubes (mixture mean)", "o-"),
+                              ("cv", "constant velocity (last two points)", "s--"),
+                              ("cv_smoothed", "constant velocity (window mean)", "^:")):
+        ax.plot(t, steps[key], style, ms=3, label=label)
+    ax.set(title=f"prediction error, {result['windows']} full-future windows",
+           xlabel="prediction horizon (s)", ylabel="distance to the true position (m)")
+    ax.legend(fontsize=8)
+    fig.suptitle(f"{result['data']['test_tracks']}: {result['data']['tracks']} test tracks", fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -210,7 +210,8 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     if lib is None:
         lib = fit_library(cfg, world_demos.generate_demonstrations(cfg, e.demo_seed, e.demos_per_maneuver))
     succ = list(i.successors) if successors is None else successors
-    model = flt.make_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
+    # library_intent_model: a refined library's temperature (and switch probability) apply.
+    model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
     key = jax.random.PRNGKey(seed)
     h = horizon_periods(cfg)
     tracks, lengths, maneuver = heldout_tracks(cfg, e.heldout_seed, e.demos_per_maneuver, h)
@@ -218,7 +219,7 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     # Sigma[M][i+t]; its test trajectories are independent per-clock draws, which that
     # likelihood models exactly. Our default (displacement covariances) is reported beside.
     tests = PAPER_TESTS.get(cfg.name, 1000)
-    paper_model = flt.make_intent_model(lib, i.window, succ, i.switch_prob, short_rule, "marginal")
+    paper_model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, "marginal")
     paper = paper_protocol(cfg, paper_model, jax.random.fold_in(key, 0), tests, "marginal")
     paper["likelihood_cov"] = paper["prediction_cov"] = "marginal"
     paper["default_model"] = paper_protocol(cfg, model, jax.random.fold_in(key, 0), tests)
@@ -238,7 +239,9 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
             "heldout_seed": e.heldout_seed, "window": i.window, "horizon_steps": h,
             "control_period_s": cfg.world.control_period_s, "epsilon": i.epsilon,
             "max_branches": i.max_branches, "scheme": i.scheme, "reference": i.reference,
-            "cov_floor_m2": i.cov_floor_m2, "switch_prob": i.switch_prob,
+            "cov_floor_m2": i.cov_floor_m2,
+            "switch_prob": i.switch_prob if lib.switch_prob is None else lib.switch_prob,
+            "temperature": lib.temperature,
             "successors": [lib.names[s] if s >= 0 else "hold"
                            for s in np.asarray(model.trans.successor).tolist()],
             "short_rule": short_rule, "likelihood_cov": cov_source,

@@ -25,9 +25,9 @@ Protocol (``real_eval``; writes ``real_eval.json``):
   latency -6 s.
 - Baselines. Constant velocity (last two points) for ADE/FDE; a lateral-speed threshold
   classifier: v = (y_newest - y_oldest) / ((w - 1) * 1 s), change_left when v > theta,
-  change_right when v < -theta, else keep_lane, with theta maximising accuracy on the
-  training windows (trips 1-2, every position); its one-hot probabilities give its Brier
-  score (it has no NLL).
+  change_right when v < -theta, else keep_lane, with theta maximising balanced accuracy
+  (mean per-maneuver recall) on the training windows (trips 1-2, every position); its
+  one-hot probabilities give its Brier score (it has no NLL).
 - Refinement. :func:`jaxrisk.intent.refine.refine` on windows of trips 1-2, split into
   training and validation by GPS window group (trip, 30 s block of the recording clock),
   so the four receivers' copies of one lane change never straddle the split; then the same
@@ -68,24 +68,38 @@ def data_available(root=DATA_ROOT) -> bool:
     return (root / "gps").is_dir() and (root / "lane change annotations").is_dir()
 
 
-def lateral_speed(obs, control_period: float = CONTROL_PERIOD):
-    """(N,) lateral speed (m/s) over each window obs (N, w, 2)."""
+def lateral_speed(obs, control_period: float):
+    """(N,) lateral speed (m/s) over each window obs (N, w, 2) sampled every
+    ``control_period`` seconds (road frame: y is the lateral position)."""
+    if not control_period > 0:
+        raise ValueError(f"control_period must be > 0, got {control_period}")
     obs = jnp.asarray(obs)
     return (obs[:, -1, 1] - obs[:, 0, 1]) / ((obs.shape[1] - 1) * control_period)
 
 
-def threshold_classify(speed, theta):
-    """keep_lane / change_left / change_right indices (N,) from lateral speeds (N,)."""
-    return jnp.where(speed > theta, gl.LEFT, jnp.where(speed < -theta, gl.RIGHT, gl.KEEP))
+def threshold_classify(speed, theta, keep: int = gl.KEEP, left: int = gl.LEFT,
+                       right: int = gl.RIGHT):
+    """Maneuver indices (N,) from lateral speeds (N,): ``left`` above theta, ``right`` below
+    -theta, else ``keep``."""
+    return jnp.where(speed > theta, left, jnp.where(speed < -theta, right, keep))
 
 
-def fit_threshold(speed, label, candidates: int = 200) -> float:
-    """The theta among quantiles of |speed| with the highest accuracy (the smallest on ties)."""
+def fit_threshold(speed, label, candidates: int = 200, keep: int = gl.KEEP,
+                  left: int = gl.LEFT, right: int = gl.RIGHT) -> float:
+    """The theta among ``candidates`` quantiles of |speed| with the highest balanced accuracy
+    (mean recall over the maneuvers present in ``label``; the smallest theta on ties).
+
+    Balanced, not plain, accuracy: on data that are mostly lane keeping, plain accuracy is
+    maximised by a threshold no window reaches ("never a lane change")."""
     speed = jnp.asarray(speed)
+    label = jnp.asarray(label)
     thetas = jnp.quantile(jnp.abs(speed), jnp.linspace(0.0, 1.0, candidates))
-    acc = jnp.mean(threshold_classify(speed[None, :], thetas[:, None]) == jnp.asarray(label)[None],
-                   axis=1)
-    return float(thetas[int(jnp.argmax(acc))])
+    pred = threshold_classify(speed[None, :], thetas[:, None], keep, left, right)
+    classes = [c for c in (keep, left, right) if bool(jnp.any(label == c))]
+    recall = [jnp.sum((pred == c) & (label == c)[None], axis=1) / jnp.sum(label == c)
+              for c in classes]
+    score = jnp.mean(jnp.stack(recall), axis=0)
+    return float(thetas[int(jnp.argmax(score))])
 
 
 def _groups(meta: gl.WindowMeta) -> np.ndarray:
@@ -177,8 +191,8 @@ def real_eval(root=DATA_ROOT, *, window: int = WINDOW, horizon: int = HORIZON,
           for k, v in result["models"]["before"].items()}
 
     every = wn.make_windows(demos, window, horizon, 1)
-    theta = fit_threshold(lateral_speed(every.obs), every.label)
-    pred_thr = np.asarray(threshold_classify(lateral_speed(test.obs), theta))
+    theta = fit_threshold(lateral_speed(every.obs, CONTROL_PERIOD), every.label)
+    pred_thr = np.asarray(threshold_classify(lateral_speed(test.obs, CONTROL_PERIOD), theta))
     onehot = np.eye(lib.num_maneuvers)[pred_thr]
     result["models"]["threshold"] = _blocks(
         test, tau, receiver,

@@ -147,3 +147,37 @@ def pairwise_distances(seqs, lengths):
 
     # lax.map over rows bounds the working set to one row of N pairs at a time.
     return jax.lax.map(lambda x: row(*x), (seqs, lengths))
+
+
+def _distance_scan(a, la, b, lb):
+    """dtw_distance without storing the diagonals: the answer is picked up in the carry at
+    diagonal la + lb - 2 (same arithmetic, so the same float32 result)."""
+    a = jnp.asarray(a, jnp.float32)
+    b = jnp.asarray(b, jnp.float32)
+    ta, tb = a.shape[0], b.shape[0]
+    rows = jnp.arange(ta)
+    target = la + lb - 2
+
+    def step(carry, d):
+        prev1, prev2, found = carry
+        cols = d - rows
+        inside = (cols >= 0) & (cols < tb)
+        cost = jnp.linalg.norm(a - b[jnp.clip(cols, 0, tb - 1)], axis=-1)
+        best = jnp.minimum(jnp.minimum(_shift_down(prev1), prev1), _shift_down(prev2))
+        best = jnp.where((d == 0) & (rows == 0), 0.0, best)
+        cur = jnp.where(inside, cost + best, _INF)
+        found = jnp.where(d == target, cur[la - 1], found)
+        return (cur, prev1, found), None
+
+    init = (jnp.full((ta,), _INF, jnp.float32), jnp.full((ta,), _INF, jnp.float32),
+            jnp.asarray(_INF, jnp.float32))
+    (_, _, found), _ = jax.lax.scan(step, init, jnp.arange(ta + tb - 1))
+    return found
+
+
+@jax.jit
+def pair_distances(seqs, lengths, ia, ib):
+    """DTW distances of the pairs (seqs[ia[k]], seqs[ib[k]]): seqs (N, T, 2), lengths (N,),
+    ia, ib (K,) int -> (K,) float32, all K pairs in one vectorised scan."""
+    lengths = jnp.asarray(lengths, jnp.int32)
+    return jax.vmap(_distance_scan)(seqs[ia], lengths[ia], seqs[ib], lengths[ib])

@@ -140,6 +140,36 @@ def make_intent_model(lib: TubeLibrary, window: int = 10,
                        trans=make_transitions(lib, successors, switch_prob))
 
 
+def _temper(tables: LikelihoodTables, inv_temperature) -> LikelihoodTables:
+    # Scaling the fast path's coefficients and constant scales the log-likelihood exactly.
+    # Unusable states keep -inf without entering the product: d(-inf * t)/dt = -inf would
+    # turn their zero cotangent into NaN.
+    usable = jnp.isfinite(tables.const)
+    const = jnp.where(usable, tables.const, 0.0) * inv_temperature
+    return LikelihoodTables(coef=tables.coef * inv_temperature,
+                            const=jnp.where(usable, const, -jnp.inf))
+
+
+def temper_model(model: IntentModel, temperature) -> IntentModel:
+    """``model`` with every eq.-5 log-likelihood divided by ``temperature`` (> 0); jittable."""
+    inv = 1.0 / jnp.asarray(temperature, model.lib.mean.dtype)
+    return model._replace(window=_temper(model.window, inv), pair=_temper(model.pair, inv))
+
+
+def library_intent_model(lib: TubeLibrary, window: int,
+                         successors: Sequence[int | str] | Mapping[str, str] | None = None,
+                         switch_prob: float = 0.0, short_rule: str = "extrapolate",
+                         cov_source: str = "displacement") -> IntentModel:
+    """:func:`make_intent_model` with the parameters a refined library carries: its
+    likelihood temperature (``lib.temperature``) and, when it has one, its switch
+    probability (``lib.switch_prob`` replaces ``switch_prob``). A fitted library gives
+    exactly :func:`make_intent_model`."""
+    if lib.switch_prob is not None:
+        switch_prob = lib.switch_prob
+    model = make_intent_model(lib, window, successors, switch_prob, short_rule, cov_source)
+    return temper_model(model, lib.temperature) if lib.temperature != 1.0 else model
+
+
 def uniform_log_prior(lib: TubeLibrary) -> jax.Array:
     """(M, L) float32: uniform over maneuvers, then uniform over each tube's valid clocks.
 

@@ -1,63 +1,195 @@
-"""Build the intent recognizer of a scenario from its configuration."""
+"""Build the intent recognizer of a scenario from its configuration, and check that a tube
+library fits the scenario or the tracks it is used with."""
 
 from __future__ import annotations
 
 import sys
+import warnings
+
+import numpy as np
 
 from ..config import ScenarioConfig
-from ..data.tracks import read_tracks
+from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
+from ..options import TrackFrame
 from ..world.demos import generate_demonstrations, load_demonstrations
-from .filter import IntentModel, make_intent_model
+from .filter import IntentModel, library_intent_model
 from .perception import horizon_periods
-from .tubes import TubeLibrary, build_library_from, load_library
+from .tubes import START_FRAME, TubeLibrary, build_library_from, load_library, travel_axis_of
+from .windows import TrackSplit, split_tracks
 
-__all__ = ["demos_from_tracks", "fit_library", "horizon_periods", "intent_model", "library_for",
-           "library_from_tracks"]
+__all__ = ["check_library_frame", "check_tracks_frame", "default_frame", "demos_from_tracks",
+           "fit_library", "horizon_periods", "intent_model", "library_for",
+           "library_from_tracks", "read_config_tracks", "scenario_travel_axis", "split_track_set"]
+
+SCENARIO_TRAVEL = {"left_turn": (0.0, -1.0), "lane_change": (1.0, 0.0)}
+"""Direction of travel of the simulator's agents in its world frame: the left turn's oncoming
+agent drives south (-y), the lane change's road runs along +x."""
+MAX_FRAME_ANGLE_DEG = 45.0
+"""A library whose direction of travel is further than this from the scenario's (or from the
+tracks') is refused."""
+_MAX_SKIPS_SHOWN = 10
 
 
-def fit_library(cfg: ScenarioConfig, demos) -> TubeLibrary:
-    """Alg. 1 on ``demos`` (a ``Demonstrations``) with the config's DTW reference, tube length
-    and covariance floor."""
+def scenario_travel_axis(cfg: ScenarioConfig) -> tuple[float, float]:
+    """The agents' direction of travel in the coordinates a library must use for ``cfg``:
+    the simulator's layout, or the road frame's +x for kind ``recorded`` in frames road/world
+    ((0, 0), no requirement, for a recorded config in frame scenario)."""
+    if cfg.simulated:
+        return SCENARIO_TRAVEL[cfg.kind]
+    return (1.0, 0.0) if cfg.recorded.frame != TrackFrame.SCENARIO else START_FRAME
+
+
+def _angle_deg(a, b) -> float | None:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if not (np.linalg.norm(a) > 0 and np.linalg.norm(b) > 0):
+        return None
+    c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _axis_text(axis) -> str:
+    return f"({axis[0]:+.2f}, {axis[1]:+.2f})"
+
+
+def _describe(lib: TubeLibrary, what: str) -> str:
+    frame = f"frame {lib.frame!r}" if lib.frame else "frame unknown"
+    return f"library {what} ({frame}, travel direction {_axis_text(lib.travel_axis)})"
+
+
+def check_library_frame(cfg: ScenarioConfig, lib: TubeLibrary, what: str) -> None:
+    """Raise ValueError, naming the library (``what``: its file or data) and the scenario,
+    when the library's direction of travel is more than MAX_FRAME_ANGLE_DEG from the
+    scenario's; warn when the library does not know its direction."""
+    want = scenario_travel_axis(cfg)
+    if want == START_FRAME:
+        return
+    angle = _angle_deg(lib.travel_axis, want)
+    if angle is None:
+        warnings.warn(f"{_describe(lib, what)}: direction of travel unknown, not checked against "
+                      f"scenario {cfg.name!r}", stacklevel=2)
+        return
+    if angle > MAX_FRAME_ANGLE_DEG:
+        raise ValueError(
+            f"frame mismatch: {_describe(lib, what)} against scenario {cfg.name!r} (kind {cfg.kind}), "
+            f"whose agents travel along {_axis_text(want)}: {angle:.0f} degrees apart. Fit the tubes "
+            f"in the scenario's frame (tracks: --frame scenario for its world coordinates, road/world "
+            f"for a road running along +x)")
+
+
+def check_tracks_frame(lib: TubeLibrary, demos, what: str, lib_what: str) -> None:
+    """Raise ValueError when tracks (``demos``, after their frame transform) travel more
+    than MAX_FRAME_ANGLE_DEG away from the library's direction of travel."""
+    axis = travel_axis_of(demos.positions, demos.lengths)
+    angle = _angle_deg(lib.travel_axis, axis)
+    if angle is not None and angle > MAX_FRAME_ANGLE_DEG:
+        raise ValueError(
+            f"frame mismatch: {_describe(lib, lib_what)} against tracks {what} (frame "
+            f"{demos.frame!r}, travel direction {_axis_text(axis)}): {angle:.0f} degrees apart")
+
+
+def fit_library(cfg: ScenarioConfig, demos, *, source: str = "", progress: bool | None = None
+                ) -> TubeLibrary:
+    """Alg. 1 on ``demos`` (a ``Demonstrations``) with the config's DTW reference, medoid
+    sample, tube length and covariance floor; the result is checked against the scenario's
+    layout (:func:`check_library_frame`)."""
     if tuple(demos.maneuver_names) != tuple(cfg.agents.maneuvers):
         raise ValueError(f"demonstrations are of maneuvers {list(demos.maneuver_names)}, "
                          f"the config's agents do {list(cfg.agents.maneuvers)}")
     i = cfg.intent
-    # The lane-change road runs along +x (jaxrisk.world.geometry).
-    axis = (1.0, 0.0) if i.frame == "cruise" else (0.0, 0.0)
-    return build_library_from(demos, reference=i.reference, cov_floor=i.cov_floor_m2,
-                              tube_length=i.tube_length or None, cruise_axis=axis)
+    # The cruise frame's axis is the road's: +x in the lane-change world and in the road frame.
+    axis = (1.0, 0.0) if i.frame == "cruise" else START_FRAME
+    frame = {"road": "road", "scenario": "scenario"}.get(demos.frame, "scenario")
+    lib = build_library_from(demos, reference=i.reference, cov_floor=i.cov_floor_m2,
+                             tube_length=i.tube_length or None, cruise_axis=axis,
+                             medoid_sample=i.medoid_sample, frame=frame,
+                             source=source or "demonstrations", progress=progress)
+    check_library_frame(cfg, lib, f"fitted on {source or 'demonstrations'}")
+    return lib
 
 
-def intent_model(cfg: ScenarioConfig, lib: TubeLibrary) -> IntentModel:
+def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "extrapolate",
+                 cov_source: str = "displacement", successors=None) -> IntentModel:
+    """The recognizer of ``cfg`` on ``lib``: the config's window, successors and switch
+    probability, and every parameter a refined library carries (its temperature, and its
+    switch probability when it learned one; :func:`jaxrisk.intent.filter.library_intent_model`)."""
     i = cfg.intent
-    return make_intent_model(lib, window=i.window, successors=list(i.successors), switch_prob=i.switch_prob)
+    succ = list(i.successors) if successors is None else successors
+    return library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
+
+
+def load_checked_library(cfg: ScenarioConfig, pfts) -> TubeLibrary:
+    """:func:`load_library`, checked against the config's maneuvers and layout."""
+    lib = load_library(pfts)
+    if tuple(lib.names) != tuple(cfg.agents.maneuvers):
+        raise ValueError(f"{pfts}: tubes of {list(lib.names)}, the config needs {list(cfg.agents.maneuvers)}")
+    check_library_frame(cfg, lib, str(pfts))
+    return lib
 
 
 def library_for(cfg: ScenarioConfig, pfts: str | None = None, demos: str | None = None) -> TubeLibrary:
     """The tubes a command uses: loaded from ``pfts``, else fitted on ``demos`` (a file), else
     fitted on freshly generated demonstrations (``experiment.demo_seed``)."""
     if pfts:
-        lib = load_library(pfts)
-        if tuple(lib.names) != tuple(cfg.agents.maneuvers):
-            raise ValueError(f"{pfts}: tubes of {list(lib.names)}, the config needs {list(cfg.agents.maneuvers)}")
-        return lib
+        return load_checked_library(cfg, pfts)
     d = load_demonstrations(demos) if demos else generate_demonstrations(
         cfg, cfg.experiment.demo_seed, cfg.experiment.demos_per_maneuver)
-    return fit_library(cfg, d)
+    return fit_library(cfg, d, source=str(demos) if demos else "generated demonstrations")
 
 
-def demos_from_tracks(cfg: ScenarioConfig, path, frame: str = "world"):
-    """Recorded tracks (CSV ``track_id,t,x,y,label``) as ``Demonstrations`` on the config's
-    control period and maneuvers; every skipped track is reported on stderr with its reason
-    (:func:`jaxrisk.data.tracks.read_tracks`)."""
-    demos, problems = read_tracks(path, control_period=cfg.world.control_period_s,
-                                  maneuver_names=cfg.agents.maneuvers, frame=frame,
-                                  min_length=cfg.intent.window)
-    for p in problems:
-        print(f"{path}: skipped track {p.track_id}: {p.reason}", file=sys.stderr)
-    return demos
+def default_frame(cfg: ScenarioConfig, frame: str | None = None) -> str:
+    """``frame`` when given, else the config's ``recorded.frame`` for kind recorded and
+    ``scenario`` (the simulator's world coordinates) for the simulator kinds."""
+    if frame:
+        return str(TrackFrame(frame))
+    return str(cfg.recorded.frame) if not cfg.simulated else str(TrackFrame.SCENARIO)
 
 
-def library_from_tracks(cfg: ScenarioConfig, path, frame: str = "world") -> TubeLibrary:
-    """Alg. 1 on recorded tracks (:func:`demos_from_tracks`)."""
-    return fit_library(cfg, demos_from_tracks(cfg, path, frame))
+def read_config_tracks(cfg: ScenarioConfig, path, frame: str | None = None, *,
+                       quiet: bool = False) -> TrackSet:
+    """Recorded tracks (CSV) on the config's control period and maneuvers
+    (:func:`jaxrisk.data.tracks.read_track_set`); skipped tracks (the first ten, then a
+    count) and, in frame world, each scene's road axis are reported on stderr."""
+    frame = default_frame(cfg, frame)
+    got = read_track_set(path, control_period=cfg.world.control_period_s,
+                         maneuver_names=cfg.agents.maneuvers, frame=frame,
+                         min_length=cfg.intent.window, max_gap_factor=cfg.recorded.max_gap_factor)
+    if not quiet:
+        for p in got.issues[:_MAX_SKIPS_SHOWN]:
+            print(f"{path}: skipped track {p.track_id}: {p.reason}", file=sys.stderr)
+        if len(got.issues) > _MAX_SKIPS_SHOWN:
+            print(f"{path}: ... {len(got.issues) - _MAX_SKIPS_SHOWN} more skipped tracks "
+                  f"({len(got.issues)} of {len(got.issues) + len(got.demos.lengths)})",
+                  file=sys.stderr)
+        for scene, ax in got.scene_axes.items():
+            name = f"scene {scene!r}" if scene else "the file (no scene column)"
+            note = "" if ax.share >= STRAIGHT_SHARE else (
+                f"; WARNING: only {100 * ax.share:.0f} % of the displacement lies along it, the "
+                "tracks do not follow one straight road (give each road its own scene)")
+            print(f"{path}: {name}: road axis {_axis_text(ax.axis)}, {ax.tracks} track(s), "
+                  f"{ax.reversed} travelling the other way{note}", file=sys.stderr)
+    return got
+
+
+def split_track_set(tracks: TrackSet, split: TrackSplit | None, part: str) -> TrackSet:
+    """The ``part`` ("train" or "test") of ``tracks`` under ``split``; all of them when
+    ``split`` is None."""
+    if split is None:
+        return tracks
+    train, test = split_tracks(tracks.demos.seeds, tracks.demos.maneuver, split)
+    return tracks.subset(train if part == "train" else test)
+
+
+def demos_from_tracks(cfg: ScenarioConfig, path, frame: str | None = None,
+                      split: TrackSplit | None = None, part: str = "train"):
+    """Recorded tracks as ``Demonstrations`` (:func:`read_config_tracks`), optionally one
+    part of a split."""
+    return split_track_set(read_config_tracks(cfg, path, frame), split, part).demos
+
+
+def library_from_tracks(cfg: ScenarioConfig, path, frame: str | None = None,
+                        split: TrackSplit | None = None,
+                        progress: bool | None = None) -> TubeLibrary:
+    """Alg. 1 on recorded tracks (:func:`demos_from_tracks`, the training part of ``split``)."""
+    demos = demos_from_tracks(cfg, path, frame, split, "train")
+    source = str(path) + (f" (training part: {split.describe()})" if split else "")
+    return fit_library(cfg, demos, source=source, progress=progress)

@@ -85,12 +85,36 @@ def window_outcomes(model: IntentModel, windows: Windows, *, scheme: str = "wind
                      windows.horizon, scheme, eps, max_branches, cov_mode)
 
 
+def confusion_matrix(pred, label, num_classes: int) -> np.ndarray:
+    """(M, M) int64 counts: row = true maneuver, column = predicted."""
+    out = np.zeros((num_classes, num_classes), np.int64)
+    np.add.at(out, (np.asarray(label, np.int64), np.asarray(pred, np.int64)), 1)
+    return out
+
+
+def recalls(pred, label, num_classes: int) -> list[float | None]:
+    """Per-maneuver recall (fraction of its windows predicted as it); None where a maneuver
+    has no window."""
+    conf = confusion_matrix(pred, label, num_classes)
+    support = conf.sum(1)
+    return [float(conf[m, m] / support[m]) if support[m] else None for m in range(num_classes)]
+
+
+def balanced_accuracy(pred, label, num_classes: int) -> float:
+    """Mean of the per-maneuver recalls over the maneuvers present in ``label``."""
+    r = [v for v in recalls(pred, label, num_classes) if v is not None]
+    return float(np.mean(r)) if r else float("nan")
+
+
 def classification_summary(probs, label, log_probs=None) -> dict:
-    """accuracy, Brier (sum over maneuvers of (p_M - 1[M true])^2) and, given log_probs,
-    maneuver NLL (-log p(M true)), means over windows; probs (N, M), label (N,)."""
+    """accuracy, balanced accuracy (mean per-maneuver recall over the maneuvers present),
+    Brier (sum over maneuvers of (p_M - 1[M true])^2) and, given log_probs, maneuver NLL
+    (-log p(M true)), means over windows; probs (N, M), label (N,)."""
     probs, label = np.asarray(probs, np.float64), np.asarray(label)
     onehot = np.eye(probs.shape[1])[label]
-    out = {"accuracy": float(np.mean(probs.argmax(1) == label)),
+    pred = probs.argmax(1)
+    out = {"accuracy": float(np.mean(pred == label)),
+           "balanced_accuracy": balanced_accuracy(pred, label, probs.shape[1]),
            "brier": float(np.mean(np.sum((probs - onehot) ** 2, axis=1))),
            "windows": int(len(label))}
     if log_probs is not None:

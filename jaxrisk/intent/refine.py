@@ -62,7 +62,8 @@ import optax
 from jax.scipy.special import logsumexp
 
 from . import predict as pr
-from .filter import WINDOW_SCHEMES, IntentModel, Transitions, make_intent_model, window_posterior
+from .filter import (WINDOW_SCHEMES, IntentModel, Transitions, make_intent_model, temper_model,
+                     window_posterior)
 from .likelihood import LikelihoodTables, likelihood_tables
 from .tubes import TubeLibrary, validate_library
 from .windows import Windows
@@ -171,22 +172,6 @@ def switch_prob_of(params: TubeParams) -> jax.Array:
 
 
 # --- recognizer with a temperature ---------------------------------------------------------------
-
-
-def _temper(tables: LikelihoodTables, inv_temperature) -> LikelihoodTables:
-    # Scaling the fast path's coefficients and constant scales the log-likelihood exactly.
-    # Unusable states keep -inf without entering the product: d(-inf * t)/dt = -inf would
-    # turn their zero cotangent into NaN.
-    usable = jnp.isfinite(tables.const)
-    const = jnp.where(usable, tables.const, 0.0) * inv_temperature
-    return LikelihoodTables(coef=tables.coef * inv_temperature,
-                            const=jnp.where(usable, const, -jnp.inf))
-
-
-def temper_model(model: IntentModel, temperature) -> IntentModel:
-    """``model`` with every eq.-5 log-likelihood divided by ``temperature`` (> 0); jittable."""
-    inv = 1.0 / jnp.asarray(temperature, model.lib.mean.dtype)
-    return model._replace(window=_temper(model.window, inv), pair=_temper(model.pair, inv))
 
 
 def tempered_intent_model(lib: TubeLibrary, window: int,
@@ -324,6 +309,12 @@ class RefineReport(NamedTuple):
                       (0 when an earlier call with the same shapes and settings compiled them).
       train_s:        float, wall time of the optimizer steps (validation excluded).
       steps_per_s, windows_per_s: float, throughput of the optimizer steps.
+      stop_reason:    str, why the run ended: "early_stopping" (``patience`` evaluations
+                      without improvement) or "step_cap" (``steps`` reached first).
+      class_weight:   str, the window weighting (:class:`jaxrisk.options.ClassWeight`).
+      class_counts:   list of int, training windows per maneuver.
+      val_accuracy, val_balanced_accuracy: [fitted, returned] most-likely-maneuver accuracy
+                      and balanced accuracy on the validation windows.
     """
 
     steps: int
@@ -343,13 +334,28 @@ class RefineReport(NamedTuple):
     train_s: float
     steps_per_s: float
     windows_per_s: float
+    stop_reason: str = "step_cap"
+    class_weight: str = "none"
+    class_counts: tuple = ()
+    val_accuracy: tuple = ()
+    val_balanced_accuracy: tuple = ()
 
     def summary(self) -> dict:
         """JSON-ready dict (curves as lists)."""
         out = {}
         for k, v in self._asdict().items():
-            out[k] = v.tolist() if isinstance(v, np.ndarray) else v
+            out[k] = v.tolist() if isinstance(v, np.ndarray) else (list(v) if isinstance(v, tuple) else v)
         return out
+
+    def stop_text(self) -> str:
+        """One line: where the run stopped and why."""
+        if self.stop_reason == "early_stopping":
+            return (f"stopped early at step {self.steps}: no validation improvement in the last "
+                    f"evaluations since step {self.best_step}")
+        still = ("the validation objective was still improving (best at the last evaluation): "
+                 "more --steps may help" if self.best_step == self.steps else
+                 f"best at step {self.best_step}")
+        return f"stopped at the step cap ({self.steps} steps), not by early stopping; {still}"
 
 
 def _labels(temperature: bool, switch_prob: bool) -> TubeParams:
@@ -386,15 +392,21 @@ def _wrap_optimizer(inner, temperature, switch_prob, clip_norm):
                                              labels))
 
 
-def _train_chunk(params, opt_state, start, key, train: Windows, lib, successor, *, tx,
-                 n_train: int, batch: int, eval_every: int, settings: tuple):
+def _weighted_objective(params, base, successor, windows, weight, **kwargs):
+    total, man, fut = combine(objective_sums(params, base, successor, windows, weight, **kwargs))
+    return total, (man, fut)
+
+
+def _train_chunk(params, opt_state, start, key, train: Windows, train_weight, lib, successor, *,
+                 tx, n_train: int, batch: int, eval_every: int, settings: tuple):
     """``eval_every`` optimizer steps from step ``start``: (params, opt_state, losses)."""
 
     def body(carry, step):
         p, state = carry
         idx = jax.random.choice(jax.random.fold_in(key, step), n_train, (batch,), replace=False)
-        (loss, _), grads = jax.value_and_grad(objective, has_aux=True)(
-            p, lib, successor, jax.tree.map(lambda x: x[idx], train), **dict(settings))
+        (loss, _), grads = jax.value_and_grad(_weighted_objective, has_aux=True)(
+            p, lib, successor, jax.tree.map(lambda x: x[idx], train), train_weight[idx],
+            **dict(settings))
         updates, state = tx.update(grads, state, p)
         return (optax.apply_updates(p, updates), state), loss
 
@@ -439,6 +451,46 @@ def _check_windows(lib: TubeLibrary, name: str, w: Windows):
         raise ValueError(f"{name} windows contain NaN or inf")
 
 
+def class_weights(label, num_classes: int, rule: str) -> np.ndarray:
+    """(N,) float32 window weights: ones (rule "none"), or N / (K * n_c) for a window of a
+    maneuver with n_c windows among the K maneuvers present (rule "balanced"), so that every
+    maneuver present carries the same total weight and the weights average 1."""
+    label = np.asarray(label, np.int64)
+    if rule == "none":
+        return np.ones(len(label), np.float32)
+    if rule != "balanced":
+        raise ValueError(f"class_weight must be 'none' or 'balanced', got {rule!r}")
+    counts = np.bincount(label, minlength=num_classes).astype(np.float64)
+    present = int((counts > 0).sum())
+    return (len(label) / (present * counts[label])).astype(np.float32)
+
+
+@functools.partial(jax.jit, static_argnames=("scheme",))
+def _posteriors(model: IntentModel, obs, scheme: str):
+    return jax.lax.map(lambda o: logsumexp(window_posterior(model, o, scheme), axis=-1), obs,
+                       batch_size=_VAL_CHUNK)
+
+
+def _classification(model: IntentModel, windows: Windows, scheme: str) -> tuple[float, float]:
+    """(accuracy, balanced accuracy) of the most likely maneuver on ``windows``."""
+    from .metrics import balanced_accuracy
+
+    pred = np.asarray(_posteriors(model, jnp.asarray(windows.obs, model.lib.mean.dtype),
+                                  scheme)).argmax(1)
+    label = np.asarray(windows.label)
+    return float(np.mean(pred == label)), balanced_accuracy(pred, label, model.lib.num_maneuvers)
+
+
+def _quiet_bar(total: int, desc: str, progress: bool | None):
+    import sys
+
+    from tqdm import tqdm
+
+    disable = (not sys.stderr.isatty()) if progress is None else not progress
+    return tqdm(total=total, desc=desc, unit="step", disable=disable, dynamic_ncols=True,
+                leave=False)
+
+
 def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, steps: int = 600,
            lr: float = 0.05, optimizer="adam", seed: int = 0, patience: int = 5,
            temperature: bool = True, switch_prob: bool = False,
@@ -446,7 +498,8 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
            init_switch_prob: float = 0.0, scheme: str = "window",
            short_rule: str = "extrapolate", cov_source: str = "displacement",
            cov_mode: str = "displacement", batch_size: int = 128, eval_every: int = 20,
-           clip_norm: float = 10.0
+           clip_norm: float = 10.0, class_weight: str = "none",
+           init_temperature: float | None = None, progress: bool | None = None
            ) -> tuple[TubeLibrary, RefineReport]:
     """Refine ``lib`` on training windows with early stopping on validation windows.
 
@@ -468,9 +521,16 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
       batch_size: windows per step (capped at the number of training windows).
       eval_every: steps between validation evaluations.
       clip_norm: global gradient-norm clip.
+      class_weight: "none" (every window weighs 1) or "balanced" (:func:`class_weights`,
+        applied to the training batches and, with the validation windows' own counts, to the
+        validation objective used for early stopping).
+      init_temperature: starting likelihood temperature; None: ``lib.temperature`` (1 for a
+        fitted library, the stored value for a refined one).
+      progress: a progress bar on stderr (None: only on a terminal).
     Returns:
-      (refined TubeLibrary, RefineReport). Raises FloatingPointError when the objective
-      becomes non-finite.
+      (refined TubeLibrary carrying its temperature, and its switch probability when
+      learned; RefineReport). Raises FloatingPointError when the objective becomes
+      non-finite.
     """
     if scheme not in WINDOW_SCHEMES:
         raise ValueError(f"scheme must be one of {WINDOW_SCHEMES}, got {scheme!r}")
@@ -496,7 +556,11 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
     successor = base_model.trans.successor
     settings = (("cov_mode", cov_mode), ("cov_source", cov_source), ("scheme", scheme),
                 ("short_rule", short_rule))
-    params = init_params(lib, init_switch_prob)
+    t_init = lib.temperature if init_temperature is None else float(init_temperature)
+    params = init_params(lib, init_switch_prob, t_init)
+    m = lib.num_maneuvers
+    train_weight = jnp.asarray(class_weights(train_windows.label, m, class_weight))
+    val_class_weight = class_weights(val_windows.label, m, class_weight)
     tx = make_optimizer(optimizer, lr, temperature, switch_prob, clip_norm)
     opt_state = tx.init(params)
 
@@ -504,11 +568,15 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
     batch = min(batch_size, n_train)
     train = device_windows(train_windows)
     val, val_weight = _chunked(val_windows, min(_VAL_CHUNK, len(val_windows.label)))
+    if class_weight != "none":
+        padded = np.zeros(val_weight.size, np.float32)
+        padded[: len(val_class_weight)] = val_class_weight
+        val_weight = val_weight * jnp.asarray(padded.reshape(val_weight.shape))
     key = jax.random.PRNGKey(seed)
     chunk_c, t_chunk = _compiled(
         _train_chunk, dict(tx=tx, n_train=n_train, batch=batch, eval_every=eval_every,
                            settings=settings),
-        params, opt_state, jnp.int32(0), key, train, lib, successor)
+        params, opt_state, jnp.int32(0), key, train, train_weight, lib, successor)
     val_c, t_val = _compiled(_validation, dict(settings=settings), params, val, val_weight, lib,
                              successor)
     compile_s = t_chunk + t_val
@@ -524,10 +592,11 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
     evals, losses = [(0,) + val_now(params)], []
     best = evals[0][1]
     since_best = 0
+    bar = _quiet_bar(steps, "refine", progress)
     while done < steps and since_best < patience:
         t0 = time.perf_counter()
         params, opt_state, chunk_losses = chunk_c(params, opt_state, jnp.int32(done), key, train,
-                                                  lib, successor)
+                                                  train_weight, lib, successor)
         chunk_losses = np.asarray(jax.block_until_ready(chunk_losses), np.float64)
         train_s += time.perf_counter() - t0
         if not np.all(np.isfinite(chunk_losses)):
@@ -540,19 +609,36 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
             best, best_params, best_step, since_best = evals[-1][1], params, done, 0
         else:
             since_best += 1
+        bar.update(eval_every)
+        bar.set_postfix(train=f"{float(chunk_losses.mean()):.3f}", val=f"{evals[-1][1]:.3f}",
+                        best=f"{best:.3f}")
+    bar.close()
 
+    t_best = float(temperature_of(best_params))
+    s_best = float(switch_prob_of(best_params)) if switch_prob else init_switch_prob
     refined = lib if best_step == 0 else params_to_library(best_params, lib)
+    refined = refined.replace(temperature=t_best,
+                              switch_prob=s_best if switch_prob else lib.switch_prob)
     validate_library(refined)
+    before = _classification(tempered_intent_model(lib, train_windows.window, successors,
+                                                   init_switch_prob, t_init, short_rule,
+                                                   cov_source), val_windows, scheme)
+    after = _classification(tempered_intent_model(refined, train_windows.window, successors,
+                                                  s_best, t_best, short_rule, cov_source),
+                            val_windows, scheme)
     ev = np.asarray(evals, np.float64)
     report = RefineReport(
         steps=done, best_step=best_step, train_loss=np.concatenate(losses),
         eval_step=ev[:, 0].astype(np.int64), val_loss=ev[:, 1], val_maneuver=ev[:, 2],
         val_future=ev[:, 3],
-        temperature=float(temperature_of(best_params)) if temperature else 1.0,
-        switch_prob=float(switch_prob_of(best_params)) if switch_prob else init_switch_prob,
+        temperature=t_best, switch_prob=s_best,
         stopped_early=done < steps, batch_size=batch, n_train=n_train,
         n_val=len(val_windows.label), compile_s=compile_s, train_s=train_s,
-        steps_per_s=done / train_s, windows_per_s=done * batch / train_s)
+        steps_per_s=done / train_s, windows_per_s=done * batch / train_s,
+        stop_reason="early_stopping" if done < steps else "step_cap",
+        class_weight=str(class_weight),
+        class_counts=tuple(int(c) for c in np.bincount(train_windows.label, minlength=m)),
+        val_accuracy=(before[0], after[0]), val_balanced_accuracy=(before[1], after[1]))
     return refined, report
 
 

@@ -37,11 +37,31 @@ brake to a stop, so their speed is the very thing the tubes must model).
 
 Maneuvers of different lengths are padded to a common L_max by repeating their last valid
 entry, with ``mask`` and ``length`` saying which clocks are real.
+
+Medoid cost. The exact medoid needs all N^2 DTW distances of a maneuver's demonstrations.
+Above ``medoid_sample`` demonstrations (default 512) the reference is the medoid of a
+seeded random subset of that size (``medoid_seed``), so the fit is linear in N: the
+alignments and statistics still use every demonstration. At or below it the medoid is exact.
+
+Covariances are symmetrised, (C + C^T) / 2, before they are stored: float32 sums of the
+two off-diagonal entries of one matrix are computed in different orders and differ by a
+few ulps, which a saved library must not carry (:func:`validate_library` compares with a
+tolerance relative to each matrix's scale).
+
+Library metadata (static fields, saved with the arrays): ``travel_axis``, the unit
+direction in which the fitting demonstrations travel (their mean initial velocity) in the
+library's coordinates, compared with a scenario's layout before the library is used;
+``frame``, how those coordinates were obtained (``"road"``: x along the road in the
+direction of travel, y to its left; ``"scenario"``: a scenario's world frame; ``""``:
+unknown); ``temperature`` and ``switch_prob``, the likelihood temperature and switch
+probability of a refinement (1 and None for a fitted library: the config's switch
+probability applies); ``source``, a free-text description of the fitting data.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -54,9 +74,17 @@ from ..options import Reference, values
 from . import dtw
 
 REFERENCES = values(Reference)
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READS_VERSIONS = (1, 2)
 _ARRAY_KEYS = ("mean", "cov", "mask", "length", "disp_cov")
 START_FRAME = (0.0, 0.0)
+MEDOID_SAMPLE = 512
+PAIR_CHUNK = 4096
+"""DTW pairs per compiled call of :func:`jaxrisk.intent.dtw.pairwise_distances`."""
+ALIGN_CHUNK = 1024
+"""Demonstrations aligned per compiled call."""
+# Symmetry tolerance of a stored covariance, relative to its largest diagonal entry.
+SYMMETRY_RTOL = 1e-5
 
 
 @struct.dataclass
@@ -76,6 +104,8 @@ class TubeLibrary:
       cov_floor: static float, the m^2 added to every covariance's diagonal.
       cruise_axis: static (2,) tuple, the cruise frame's unit axis u, or (0, 0) for the
                  start frame (module docstring).
+      travel_axis, frame, temperature, switch_prob, source: static metadata (module
+                 docstring); travel_axis (0, 0) when unknown.
     Padding (clocks >= length) repeats the last valid entry along every clock axis.
     """
 
@@ -88,6 +118,11 @@ class TubeLibrary:
     control_period: float = struct.field(pytree_node=False)
     cov_floor: float = struct.field(pytree_node=False)
     cruise_axis: tuple = struct.field(pytree_node=False, default=START_FRAME)
+    travel_axis: tuple = struct.field(pytree_node=False, default=START_FRAME)
+    frame: str = struct.field(pytree_node=False, default="")
+    temperature: float = struct.field(pytree_node=False, default=1.0)
+    switch_prob: float | None = struct.field(pytree_node=False, default=None)
+    source: str = struct.field(pytree_node=False, default="")
 
     @property
     def num_maneuvers(self) -> int:
@@ -130,8 +165,9 @@ def tube_statistics(aligned, cov_floor: float):
     cross = jnp.einsum("nap,ncq->acpq", x, x) / (n - 1)  # Cov(x_a, x_c)
     auto = jnp.einsum("aapq->apq", cross)
     floor = cov_floor * jnp.eye(2, dtype=jnp.float32)
-    cov = auto + floor
-    disp = auto[:, None] + auto[None, :] - cross - jnp.swapaxes(cross, -1, -2) + floor
+    sym = lambda c: 0.5 * (c + jnp.swapaxes(c, -1, -2))
+    cov = sym(auto) + floor
+    disp = sym(auto[:, None] + auto[None, :] - cross - jnp.swapaxes(cross, -1, -2)) + floor
     return mean, cov, disp
 
 
@@ -147,13 +183,90 @@ def _resample(seq, length: int):
 _align_all = jax.jit(jax.vmap(dtw.align_to_reference, in_axes=(None, None, 0, 0)))
 
 
-def _reference_index(seqs, lengths, reference: str) -> int:
+def _quiet_bar(total: int, desc: str, progress: bool | None):
+    """A tqdm bar on stderr: shown on a terminal unless ``progress`` is False, and forced on
+    when it is True."""
+    import sys
+
+    from tqdm import tqdm
+
+    disable = (not sys.stderr.isatty()) if progress is None else not progress
+    return tqdm(total=total, desc=desc, unit="", disable=disable, dynamic_ncols=True, leave=False)
+
+
+def medoid_subset(count: int, sample: int, seed: int) -> np.ndarray:
+    """Indices among ``count`` demonstrations whose medoid is the reference: all of them when
+    count <= sample, else ``sample`` of them drawn without replacement (sorted), seeded."""
+    if count <= sample:
+        return np.arange(count)
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(count, sample, replace=False))
+
+
+def _pairwise_sums(seqs, lengths, bar) -> np.ndarray:
+    """Row sums of the DTW distance matrix of seqs (N, T, 2), computed over the N (N - 1) / 2
+    pairs in chunks of PAIR_CHUNK (one compilation when there are several chunks), float64."""
+    n = len(lengths)
+    ia, ib = np.triu_indices(n, k=1)
+    sums = np.zeros(n, np.float64)
+    seqs = jnp.asarray(seqs, jnp.float32)
+    lengths = jnp.asarray(lengths, jnp.int32)
+    total = ia.size
+    for start in range(0, total, PAIR_CHUNK):
+        a, b = ia[start: start + PAIR_CHUNK], ib[start: start + PAIR_CHUNK]
+        k = a.size
+        if total > PAIR_CHUNK and k < PAIR_CHUNK:
+            a, b = np.pad(a, (0, PAIR_CHUNK - k)), np.pad(b, (0, PAIR_CHUNK - k))
+        d = np.asarray(dtw.pair_distances(seqs, lengths, jnp.asarray(a), jnp.asarray(b)),
+                       np.float64)[:k]
+        np.add.at(sums, a[:k], d)
+        np.add.at(sums, b[:k], d)
+        bar.update(k)
+    return sums
+
+
+def _reference_index(seqs, lengths, reference: str, sample: int = MEDOID_SAMPLE,
+                     seed: int = 0, bar=None) -> int:
     if reference == "first":
         return 0
     if reference == "longest":
         return int(np.argmax(lengths))
-    dist = np.asarray(dtw.pairwise_distances(seqs, lengths))
-    return int(np.argmin(dist.sum(axis=1)))
+    subset = medoid_subset(len(lengths), sample, seed)
+    if bar is None:
+        bar = _quiet_bar(0, "", False)
+    sums = _pairwise_sums(np.asarray(seqs)[subset], np.asarray(lengths)[subset], bar)
+    return int(subset[int(np.argmin(sums))])
+
+
+def _align_chunked(ref, ref_len: int, seqs, lens, bar) -> np.ndarray:
+    """:func:`dtw.align_to_reference` of every row of seqs, ALIGN_CHUNK rows per call."""
+    n = len(lens)
+    if n <= ALIGN_CHUNK:
+        out = np.asarray(_align_all(ref, ref_len, seqs, lens))
+        bar.update(n)
+        return out
+    parts = []
+    for start in range(0, n, ALIGN_CHUNK):
+        s, l = seqs[start: start + ALIGN_CHUNK], lens[start: start + ALIGN_CHUNK]
+        k = len(l)
+        if k < ALIGN_CHUNK:
+            s = np.concatenate([s, np.repeat(s[-1:], ALIGN_CHUNK - k, 0)])
+            l = np.concatenate([l, np.repeat(l[-1:], ALIGN_CHUNK - k)])
+        parts.append(np.asarray(_align_all(ref, ref_len, s, l))[:k])
+        bar.update(k)
+    return np.concatenate(parts)
+
+
+def travel_axis_of(positions, lengths) -> tuple[float, float]:
+    """Unit direction of the mean first-step displacement of demonstrations (N, T, 2), or
+    (0, 0) when they do not move."""
+    positions = np.asarray(positions, np.float64)
+    step = positions[:, 1] - positions[:, 0]
+    total = step[np.asarray(lengths) >= 2].sum(0)
+    norm = float(np.linalg.norm(total))
+    if not norm > 1e-9:
+        return START_FRAME
+    return (float(total[0] / norm), float(total[1] / norm))
 
 
 def _check_demonstrations(positions, lengths, maneuver, names):
@@ -185,7 +298,9 @@ def _check_demonstrations(positions, lengths, maneuver, names):
 def build_library(positions, lengths, maneuver, maneuver_names: Sequence[str],
                   control_period: float, *, reference: str = "medoid",
                   cov_floor: float = 0.01, tube_length: int | None = None,
-                  cruise_axis=START_FRAME) -> TubeLibrary:
+                  cruise_axis=START_FRAME, medoid_sample: int = MEDOID_SAMPLE,
+                  medoid_seed: int = 0, frame: str = "", source: str = "",
+                  progress: bool | None = None) -> TubeLibrary:
     """Learn one flow tube per maneuver (module docstring gives the method).
 
     Args:
@@ -198,6 +313,9 @@ def build_library(positions, lengths, maneuver, maneuver_names: Sequence[str],
       cov_floor: m^2 added to every covariance's diagonal, > 0.
       tube_length: None (the reference's length) or a number of clocks >= 2.
       cruise_axis: (0, 0) for the start frame, or the unit axis of the cruise frame.
+      medoid_sample, medoid_seed: the medoid's subset rule (module docstring), sample >= 2.
+      frame, source: metadata stored in the library (module docstring).
+      progress: a progress bar on stderr (None: only on a terminal).
     """
     positions = np.asarray(positions, np.float32)
     lengths = np.asarray(lengths, np.int64)
@@ -211,6 +329,8 @@ def build_library(positions, lengths, maneuver, maneuver_names: Sequence[str],
         raise ValueError(f"tube_length must be None or >= 2, got {tube_length}")
     if not control_period > 0:
         raise ValueError(f"control_period must be > 0, got {control_period}")
+    if medoid_sample < 2:
+        raise ValueError(f"medoid_sample must be >= 2, got {medoid_sample}")
     _check_demonstrations(positions, lengths, maneuver, names)
     t_max = positions.shape[1]
     valid = (np.arange(t_max)[None, :] < lengths[:, None])[..., None]
@@ -223,16 +343,22 @@ def build_library(positions, lengths, maneuver, maneuver_names: Sequence[str],
     relative = relative - speed0[:, None, None] * clock_s[None, :, None] * axis
     relative = np.where(valid, relative, 0.0).astype(np.float32)
 
+    counts = [int(np.sum(maneuver == m)) for m in range(len(names))]
+    pairs = sum(len(medoid_subset(c, medoid_sample, 0)) * (len(medoid_subset(
+        c, medoid_sample, 0)) - 1) // 2 for c in counts) if reference == "medoid" else 0
     tubes = []
-    for m in range(len(names)):
-        rows = np.flatnonzero(maneuver == m)
-        seqs, lens = relative[rows], lengths[rows]
-        ref = _reference_index(seqs, lens, reference)
-        ref_len = int(lens[ref])
-        aligned = _align_all(seqs[ref], ref_len, seqs, lens)[:, :ref_len]
-        if tube_length is not None:
-            aligned = _resample(aligned, tube_length)
-        tubes.append(tuple(np.asarray(a) for a in tube_statistics(aligned, cov_floor)))
+    with _quiet_bar(pairs + sum(counts), "fit: DTW", progress) as bar:
+        for m in range(len(names)):
+            rows = np.flatnonzero(maneuver == m)
+            seqs, lens = relative[rows], lengths[rows]
+            bar.set_description(f"fit {names[m]}: medoid")
+            ref = _reference_index(seqs, lens, reference, medoid_sample, medoid_seed, bar)
+            ref_len = int(lens[ref])
+            bar.set_description(f"fit {names[m]}: align")
+            aligned = _align_chunked(seqs[ref], ref_len, seqs, lens, bar)[:, :ref_len]
+            if tube_length is not None:
+                aligned = _resample(aligned, tube_length)
+            tubes.append(tuple(np.asarray(a) for a in tube_statistics(aligned, cov_floor)))
 
     tube_lengths = np.array([t[0].shape[0] for t in tubes], np.int32)
     l_max = int(tube_lengths.max())
@@ -243,7 +369,9 @@ def build_library(positions, lengths, maneuver, maneuver_names: Sequence[str],
     return TubeLibrary(mean=jnp.asarray(mean), cov=jnp.asarray(cov), mask=jnp.asarray(mask),
                        length=jnp.asarray(tube_lengths), disp_cov=jnp.asarray(disp),
                        names=names, control_period=float(control_period),
-                       cov_floor=float(cov_floor), cruise_axis=tuple(float(a) for a in axis))
+                       cov_floor=float(cov_floor), cruise_axis=tuple(float(a) for a in axis),
+                       travel_axis=travel_axis_of(positions, lengths), frame=str(frame),
+                       source=str(source))
 
 
 def build_library_from(demos, **kwargs) -> TubeLibrary:
@@ -260,8 +388,9 @@ def _pad_clock(x, l_max: int, axes):
 
 # --- save / load -----------------------------------------------------------------------------
 #
-# ``.npz`` schema, format_version 1 (all arrays; M maneuvers, L clocks):
-#   format_version ()           int64, 1
+# ``.npz`` schema, format_version 2 (all arrays; M maneuvers, L clocks); version 1 files
+# (without the last five keys) are read too:
+#   format_version ()           int64, 2
 #   names          (M,)         unicode str
 #   control_period ()           float64, s
 #   cov_floor      ()           float64, m^2
@@ -271,21 +400,51 @@ def _pad_clock(x, l_max: int, axes):
 #   length         (M,)         int32, in [2, L]
 #   disp_cov       (M, L, L, 2, 2) float32, symmetric positive definite
 #   cruise_axis    (2,)         float64, optional (absent: (0, 0), the start frame)
+#   travel_axis    (2,)         float64, unit direction of travel, (0, 0) unknown; version 1:
+#                               the cruise axis, else the tubes' mean first step
+#   frame          ()           unicode str, "road" | "scenario" | "" (unknown)
+#   temperature    ()           float64, > 0, likelihood temperature (1: fitted)
+#   switch_prob    ()           float64, refined switch probability, NaN: the config's
+#   source         ()           unicode str, what the library was fitted on
+
+
+def _symmetric(a) -> np.ndarray:
+    a = np.asarray(a)
+    return (0.5 * (a + np.swapaxes(a, -1, -2))).astype(a.dtype)
 
 
 def save_library(path: str | Path, lib: TubeLibrary) -> None:
-    """Write ``lib`` to ``path`` (.npz, schema above)."""
+    """Write ``lib`` to ``path`` (.npz, schema above), covariances symmetrised; the result
+    always loads (:func:`load_library`): a library that does not validate is refused here,
+    naming ``path``."""
+    lib = lib.replace(cov=jnp.asarray(_symmetric(lib.cov)),
+                      disp_cov=jnp.asarray(_symmetric(lib.disp_cov)))
+    try:
+        validate_library(lib)
+    except ValueError as err:
+        raise ValueError(f"{path}: refusing to write an invalid library: {err}") from None
     np.savez(path, format_version=np.int64(FORMAT_VERSION), names=np.array(lib.names, dtype=str),
              control_period=np.float64(lib.control_period), cov_floor=np.float64(lib.cov_floor),
              cruise_axis=np.asarray(lib.cruise_axis, np.float64),
+             travel_axis=np.asarray(lib.travel_axis, np.float64), frame=np.array(lib.frame),
+             temperature=np.float64(lib.temperature),
+             switch_prob=np.float64(np.nan if lib.switch_prob is None else lib.switch_prob),
+             source=np.array(lib.source),
              **{k: np.asarray(getattr(lib, k)) for k in _ARRAY_KEYS})
 
 
 def _check_spd(name: str, a: np.ndarray):
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} contains NaN or inf")
-    if not np.allclose(a, np.swapaxes(a, -1, -2), rtol=1e-5, atol=1e-7):
-        raise ValueError(f"{name} is not symmetric")
+    # Relative to each matrix's scale: float32 entries of a matrix with a diagonal of 1e2 m^2
+    # carry rounding of ~1e-5 m^2 on an off-diagonal entry that is itself ~0.
+    scale = np.maximum(np.abs(a[..., 0, 0]), np.abs(a[..., 1, 1]))
+    asym = np.abs(a[..., 0, 1] - a[..., 1, 0])
+    bad_sym = asym > SYMMETRY_RTOL * scale + 1e-12
+    if np.any(bad_sym):
+        where = tuple(int(i) for i in np.argwhere(bad_sym)[0])
+        raise ValueError(f"{name}{list(where)} is not symmetric (|C01 - C10| = "
+                         f"{float(asym[where]):.3g} against a scale of {float(scale[where]):.3g})")
     det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
     bad = ~((a[..., 0, 0] > 0) & (det > 0))
     if np.any(bad):
@@ -318,6 +477,10 @@ def validate_library(lib: TubeLibrary) -> None:
     _check_spd("disp_cov", disp)
     if not lib.control_period > 0 or not lib.cov_floor > 0:
         raise ValueError("control_period and cov_floor must be > 0")
+    if not lib.temperature > 0:
+        raise ValueError(f"temperature must be > 0, got {lib.temperature}")
+    if lib.switch_prob is not None and not 0.0 <= lib.switch_prob <= 1.0:
+        raise ValueError(f"switch_prob must be in [0, 1], got {lib.switch_prob}")
 
 
 def load_library(path: str | Path) -> TubeLibrary:
@@ -329,8 +492,17 @@ def load_library(path: str | Path) -> TubeLibrary:
     if missing:
         raise ValueError(f"{path}: missing keys {missing}")
     version = int(data["format_version"])
-    if version != FORMAT_VERSION:
-        raise ValueError(f"{path}: format_version {version}, this code reads {FORMAT_VERSION}")
+    if version not in READS_VERSIONS:
+        raise ValueError(f"{path}: format_version {version}, this code reads {READS_VERSIONS}")
+    cruise = tuple(float(a) for a in data.get("cruise_axis", START_FRAME))
+    if "travel_axis" in data:
+        travel = tuple(float(a) for a in data["travel_axis"])
+    elif cruise != START_FRAME:
+        travel = cruise
+    else:
+        mean, length = np.asarray(data["mean"], np.float64), np.asarray(data["length"])
+        travel = travel_axis_of(mean, length)
+    switch = float(data["switch_prob"]) if "switch_prob" in data else math.nan
     lib = TubeLibrary(mean=jnp.asarray(data["mean"], jnp.float32),
                       cov=jnp.asarray(data["cov"], jnp.float32),
                       mask=jnp.asarray(data["mask"], bool),
@@ -339,7 +511,11 @@ def load_library(path: str | Path) -> TubeLibrary:
                       names=tuple(str(s) for s in data["names"].reshape(-1)),
                       control_period=float(data["control_period"]),
                       cov_floor=float(data["cov_floor"]),
-                      cruise_axis=tuple(float(a) for a in data.get("cruise_axis", START_FRAME)))
+                      cruise_axis=cruise, travel_axis=travel,
+                      frame=str(data.get("frame", "")),
+                      temperature=float(data.get("temperature", 1.0)),
+                      switch_prob=None if math.isnan(switch) else switch,
+                      source=str(data.get("source", "")))
     try:
         validate_library(lib)
     except ValueError as err:

@@ -101,3 +101,76 @@ def split_groups(groups, val_fraction: float, seed: int):
     return np.flatnonzero(~is_val[inverse]), np.flatnonzero(is_val[inverse])
 
 
+
+
+class TrackSplit(NamedTuple):
+    """A train/test split of tracks (``--split``): by track, stratified by label, seeded.
+
+    Either ``test_fraction`` in (0, 1) (about that share of each label's tracks is test), or
+    ``fold`` of ``folds`` (1-based; each label's tracks are dealt round-robin into ``folds``
+    folds and fold ``fold`` is test, so the folds 1..folds cover every track once).
+    """
+
+    test_fraction: float | None = None
+    fold: int | None = None
+    folds: int | None = None
+    seed: int = 0
+
+    @classmethod
+    def parse(cls, text: str, seed: int = 0) -> "TrackSplit":
+        """``"0.3"`` (test fraction) or ``"2/5"`` (fold 2 of 5); ValueError otherwise."""
+        text = text.strip()
+        if "/" in text:
+            a, _, b = text.partition("/")
+            try:
+                fold, folds = int(a), int(b)
+            except ValueError:
+                fold = folds = 0
+            if not (folds >= 2 and 1 <= fold <= folds):
+                raise ValueError(f"split {text!r}: expected FOLD/FOLDS with 1 <= FOLD <= FOLDS "
+                                 "and FOLDS >= 2, e.g. 2/5")
+            return cls(fold=fold, folds=folds, seed=seed)
+        try:
+            frac = float(text)
+        except ValueError:
+            frac = float("nan")
+        if not 0.0 < frac < 1.0:
+            raise ValueError(f"split {text!r}: expected a test fraction in (0, 1), e.g. 0.3, "
+                             "or FOLD/FOLDS, e.g. 2/5")
+        return cls(test_fraction=frac, seed=seed)
+
+    def describe(self) -> str:
+        part = (f"test fraction {self.test_fraction:g}" if self.test_fraction is not None
+                else f"fold {self.fold}/{self.folds}")
+        return f"{part}, stratified by label, by track, seed {self.seed}"
+
+    def as_dict(self) -> dict:
+        return {"test_fraction": self.test_fraction, "fold": self.fold, "folds": self.folds,
+                "seed": self.seed, "rule": self.describe()}
+
+
+def split_tracks(track_ids, labels, split: TrackSplit):
+    """(train_idx, test_idx) into N tracks for ``split`` (:class:`TrackSplit`).
+
+    Deterministic in (track ids, labels, split): tracks are ordered by id within each label
+    (unlabelled tracks, -1, form their own stratum) before the seeded permutation, so the
+    order of the file does not matter and ``fit --split`` and ``evaluate --split`` with the
+    same file and split see complementary parts. Raises ValueError when a side is empty.
+    """
+    ids = np.asarray(track_ids, np.int64)
+    labels = np.asarray(labels, np.int64)
+    is_test = np.zeros(len(ids), bool)
+    for stratum in np.unique(labels):
+        rows = np.flatnonzero(labels == stratum)
+        rows = rows[np.argsort(ids[rows], kind="stable")]
+        rng = np.random.default_rng([split.seed, int(stratum) + 1])
+        rows = rows[rng.permutation(len(rows))]
+        if split.test_fraction is not None:
+            is_test[rows[: int(round(split.test_fraction * len(rows)))]] = True
+        else:
+            is_test[rows[np.arange(len(rows)) % split.folds == split.fold - 1]] = True
+    train, test = np.flatnonzero(~is_test), np.flatnonzero(is_test)
+    if train.size == 0 or test.size == 0:
+        raise ValueError(f"split ({split.describe()}) of {len(ids)} track(s) leaves "
+                         f"{train.size} for training and {test.size} for testing; both need one")
+    return train, test

@@ -75,6 +75,9 @@ class Scenario:
     """Constants and pure functions of one scenario configuration."""
 
     def __init__(self, cfg: ScenarioConfig):
+        if not cfg.simulated:
+            raise ValueError(f"config {cfg.name!r} is of kind 'recorded': it describes recorded tracks and has "
+                             "no world to simulate (use jaxrisk fit/refine/evaluate --tracks)")
         self.cfg = cfg
         w = cfg.world
         self.kind = cfg.kind
