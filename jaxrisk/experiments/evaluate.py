@@ -18,8 +18,9 @@ Protocol (every setting from the config; nothing from function defaults):
   (``partial_horizon``: ADE over their recorded steps, error at their last recorded step),
   and classification over every window (``all_windows``) apart too.
 - Time. Accuracy against the time of the window's newest point since the track's start,
-  and against its time relative to the track's event: the annotated ``event_t`` of the CSV,
-  else (road frame) the detected lane-line crossing, the first time the lateral position
+  and against its time relative to the track's event: the annotated ``event_t`` of the CSV
+  (a file with any annotation: tracks without one have no event), else (road frame, no
+  annotation in the file) the detected lane-line crossing, the first time the lateral position
   passes the midpoint between its first and last value, for tracks whose lateral position
   moves at least ``recorded.event_min_lateral_m``. Bins of max(control period, 0.5 s);
   every window with an observed window counts (classification needs no future); bins with
@@ -112,7 +113,9 @@ def detect_events(demos, info, min_lateral_m: float) -> tuple[np.ndarray, np.nda
     crossing of the module docstring."""
     event = np.asarray(info.event_s, np.float64).copy()
     source = np.where(np.isfinite(event), "annotated", "").astype(object)
-    if demos.frame != TrackFrame.ROAD:
+    if demos.frame != TrackFrame.ROAD or np.isfinite(event).any():
+        # Annotations, where a file has them, are authoritative: a track without one has
+        # no event (e.g. lane keeping whose map-matched offset drifts).
         return event, source
     dt = demos.control_period
     for n in np.flatnonzero(~np.isfinite(event)):

@@ -176,8 +176,7 @@ def _distance_scan(a, la, b, lb):
 
 
 @jax.jit
-def pair_distances(seqs, lengths, ia, ib):
-    """DTW distances of the pairs (seqs[ia[k]], seqs[ib[k]]): seqs (N, T, 2), lengths (N,),
-    ia, ib (K,) int -> (K,) float32, all K pairs in one vectorised scan."""
-    lengths = jnp.asarray(lengths, jnp.int32)
-    return jax.vmap(_distance_scan)(seqs[ia], lengths[ia], seqs[ib], lengths[ib])
+def pair_distances(a, la, b, lb):
+    """DTW distances of K pairs: a, b (K, T, 2), la, lb (K,) int -> (K,) float32, all K pairs
+    in one vectorised scan (equal to :func:`dtw_distance` pair by pair)."""
+    return jax.vmap(_distance_scan)(a, jnp.asarray(la, jnp.int32), b, jnp.asarray(lb, jnp.int32))

@@ -209,15 +209,15 @@ def _pairwise_sums(seqs, lengths, bar) -> np.ndarray:
     n = len(lengths)
     ia, ib = np.triu_indices(n, k=1)
     sums = np.zeros(n, np.float64)
-    seqs = jnp.asarray(seqs, jnp.float32)
-    lengths = jnp.asarray(lengths, jnp.int32)
+    seqs = np.asarray(seqs, np.float32)
+    lengths = np.asarray(lengths, np.int32)
     total = ia.size
     for start in range(0, total, PAIR_CHUNK):
         a, b = ia[start: start + PAIR_CHUNK], ib[start: start + PAIR_CHUNK]
         k = a.size
         if total > PAIR_CHUNK and k < PAIR_CHUNK:
             a, b = np.pad(a, (0, PAIR_CHUNK - k)), np.pad(b, (0, PAIR_CHUNK - k))
-        d = np.asarray(dtw.pair_distances(seqs, lengths, jnp.asarray(a), jnp.asarray(b)),
+        d = np.asarray(dtw.pair_distances(seqs[a], lengths[a], seqs[b], lengths[b]),
                        np.float64)[:k]
         np.add.at(sums, a[:k], d)
         np.add.at(sums, b[:k], d)
@@ -241,17 +241,15 @@ def _reference_index(seqs, lengths, reference: str, sample: int = MEDOID_SAMPLE,
 def _align_chunked(ref, ref_len: int, seqs, lens, bar) -> np.ndarray:
     """:func:`dtw.align_to_reference` of every row of seqs, ALIGN_CHUNK rows per call."""
     n = len(lens)
-    if n <= ALIGN_CHUNK:
-        out = np.asarray(_align_all(ref, ref_len, seqs, lens))
-        bar.update(n)
-        return out
+    # Chunks padded to a power of two (at most ALIGN_CHUNK): few distinct shapes to compile.
+    size = min(ALIGN_CHUNK, 1 << max(0, int(n - 1).bit_length()))
     parts = []
-    for start in range(0, n, ALIGN_CHUNK):
-        s, l = seqs[start: start + ALIGN_CHUNK], lens[start: start + ALIGN_CHUNK]
+    for start in range(0, n, size):
+        s, l = seqs[start: start + size], lens[start: start + size]
         k = len(l)
-        if k < ALIGN_CHUNK:
-            s = np.concatenate([s, np.repeat(s[-1:], ALIGN_CHUNK - k, 0)])
-            l = np.concatenate([l, np.repeat(l[-1:], ALIGN_CHUNK - k)])
+        if k < size:
+            s = np.concatenate([s, np.repeat(s[-1:], size - k, 0)])
+            l = np.concatenate([l, np.repeat(l[-1:], size - k)])
         parts.append(np.asarray(_align_all(ref, ref_len, s, l))[:k])
         bar.update(k)
     return np.concatenate(parts)
