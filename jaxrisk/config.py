@@ -324,10 +324,14 @@ def _validate(cfg: ScenarioConfig) -> None:
         _require(0.0 <= p <= 1.0, f"agents.maneuver_probs[{i}] = {p} must be in [0, 1]")
     _require(abs(sum(a.maneuver_probs) - 1.0) < 1e-6, f"agents.maneuver_probs sums to {sum(a.maneuver_probs)}, not 1")
     _require(len(set(a.maneuvers)) == len(a.maneuvers), "agents.maneuvers has duplicates")
-    _require(len(a.maneuvers) >= 2, f"agents.maneuvers = {list(a.maneuvers)} needs at least two maneuvers")
+    _require(len(a.maneuvers) >= 1, "agents.maneuvers is empty")
     for k, name in enumerate(a.maneuvers):
         _require(bool(name.strip()) and name != "hold" and "," not in name,
                  f"agents.maneuvers[{k}] = {name!r} must be a non-empty name other than 'hold', without commas")
+    if cfg.simulated:
+        expected = SIMULATOR_MANEUVERS[cfg.kind]
+        _require(a.maneuvers == expected, f"agents.maneuvers = {list(a.maneuvers)} must be {list(expected)} for "
+                 f"{cfg.kind} (the simulator's driver models; recorded data with other maneuvers: kind = 'recorded')")
     i = cfg.intent
     _require(len(i.successors) == len(a.maneuvers),
              f"intent.successors has {len(i.successors)} entries for {len(a.maneuvers)} maneuvers")
@@ -336,9 +340,6 @@ def _validate(cfg: ScenarioConfig) -> None:
     if cfg.kind == ScenarioKind.RECORDED:
         # Recorded data: any maneuver names; nothing is simulated or planned.
         return
-    expected = SIMULATOR_MANEUVERS[cfg.kind]
-    _require(a.maneuvers == expected, f"agents.maneuvers = {list(a.maneuvers)} must be {list(expected)} for "
-             f"{cfg.kind} (the simulator's driver models; recorded data with other maneuvers: kind = 'recorded')")
     e = cfg.ego
     ego_expected = {"left_turn": ("stop", "turn"),
                     "lane_change": ("keep_lane", "change_left", "change_right")}[cfg.kind]
