@@ -200,7 +200,7 @@ def _cmd_intent(args) -> int:
     result = evaluate(cfg, cov_source=args.likelihood_cov, seed=args.seed, lib=lib, source=source)
     path = Path(args.out) / "intent.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2))
+    path.write_text(json.dumps(result.to_json(), indent=2))
     print(summary_line(result) + f" -> {path}")
     return 0
 
@@ -539,7 +539,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="results", help="directory for result files (default: results/)")
     s.add_argument("--figures", default="figures", help="directory for the figures (default: figures/)")
     s.add_argument("--trials", type=argtypes.positive_int, default=None, help="closed-loop trials per row (default: the configs')")
-    s.add_argument("--quick", action="store_true", help="small profile grid and refinement (a smoke run)")
+    s.add_argument("--quick", action="store_true", help="every stage smaller (100 trials per row, 30 demonstrations per "
+                   "maneuver, a fifth of the paper protocol, a small profile grid, smoke refinement): a quick look")
     s.set_defaults(func=_cmd_reproduce)
     return p
 
