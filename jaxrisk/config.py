@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
-from .options import Reference, ScenarioKind, Scheme, SolverName, TubeFrame, values
+from .options import MismatchResponse, Reference, ScenarioKind, Scheme, SolverName, TubeFrame, values
 
 
 class ConfigError(ValueError):
@@ -142,6 +142,23 @@ class IntentConfig:
 
 
 @dataclass(frozen=True)
+class MismatchConfig:
+    """The model-mismatch signal and response (:mod:`jaxrisk.intent.mismatch`, README *Model mismatch*)."""
+
+    enabled: bool = True
+    false_alarm_rate: float = _f(0.002, 0.0, 0.5, lo_open=True,
+                                 doc="alpha: share of nominal windows flagged (split-conformal threshold)")
+    calibration_seed: int = _f(3, 0, None, doc="world rollouts the threshold is calibrated on")
+    calibration_per_maneuver: int = _f(100, 1, 100_000)
+    hold_s: float = _nonneg(1.0, "an agent stays flagged this long after its last flagged window")
+    response: MismatchResponse = MismatchResponse.PHYSICS
+    physics_weight: float = _f(0.5, 0.0, 1.0, lo_open=True, doc="mass of the constant-velocity branch")
+    physics_accel_std_mps2: float = _positive(1.0, "its along-track spread: an unknown constant acceleration")
+    physics_lateral_std_mps: float = _nonneg(0.3, "its cross-track spread: an unknown lateral speed")
+    widen_factor: float = _f(3.0, 1.0, None, doc="response widen: Cholesky factors times this")
+
+
+@dataclass(frozen=True)
 class RiskConfig:
     samples: int = _f(512, 1, 1 << 20)
     seed: int = _f(0, 0, None)
@@ -174,6 +191,7 @@ class ScenarioConfig:
     agents: AgentsConfig = AgentsConfig()
     ego: EgoConfig = EgoConfig()
     intent: IntentConfig = IntentConfig()
+    mismatch: MismatchConfig = MismatchConfig()
     risk: RiskConfig = RiskConfig()
     planner: PlannerConfig = PlannerConfig()
     experiment: ExperimentConfig = ExperimentConfig()

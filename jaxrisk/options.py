@@ -74,6 +74,16 @@ class SolverName(Option):
     EXACT = "exact"
 
 
+class MismatchResponse(Option):
+    """What the recognizer predicts for an agent its tubes do not explain
+    (:mod:`jaxrisk.intent.mismatch`)."""
+
+    PHYSICS = "physics"
+    WIDEN = "widen"
+    UNIFORM = "uniform"
+    NONE = "none"
+
+
 def values(enum: type[StrEnum]) -> tuple[str, ...]:
     return tuple(m.value for m in enum)
 

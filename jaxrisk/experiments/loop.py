@@ -73,6 +73,8 @@ class TrialLog:
     execution risk; NaN when none), feasible bool, search_ms float32, nodes_expanded int32,
     pruned_mass float32 (joint branch mass dropped by epsilon in the search).
     maneuver_probs (B, T, n, M) float32: recognised maneuver probabilities the planner used.
+    flagged (B, T, n) bool: the agent was flagged by the model-mismatch signal at that step
+    (its prediction then carried the mismatch response, ``jaxrisk.intent.mismatch``).
     positions (B, T + 1, V, 2) float32: all vehicles, from reset on.
     Per trial (B,): outcome (index into OUTCOMES), completion_time_s (NaN unless success),
     fallback_steps, steps, agent_maneuver (B, n), min_distance_m.
@@ -89,6 +91,7 @@ class TrialLog:
         self.nodes_expanded = np.zeros((b, t), np.int32)
         self.pruned_mass = np.zeros((b, t), np.float32)
         self.maneuver_probs = np.full((b, t, n, m), np.nan, np.float32)
+        self.flagged = np.zeros((b, t, n), bool)
         self.positions = np.zeros((b, t + 1, v, 2), np.float32)
         self.jax_ms = np.zeros((t,), np.float64)
 
@@ -125,9 +128,9 @@ def _compiled(cfg: ScenarioConfig) -> Kernels:
     sc = Scenario(cfg)
     settings = RecognizerSettings.from_config(cfg)
 
-    def perceive_all(model, states, log_prior, fixed, target):
-        agent = lambda p, w: perceive(model, settings, p, w, fixed, target)
-        return jax.vmap(jax.vmap(agent))(log_prior, states.history[:, 1:])
+    def perceive_all(model, states, log_prior, hold, fixed, target):
+        agent = lambda p, w, k: perceive(model, settings, p, w, fixed, target, k)
+        return jax.vmap(jax.vmap(agent))(log_prior, states.history[:, 1:], hold)
 
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
 
@@ -150,6 +153,9 @@ class ClosedLoop:
         self.n, self.M = sc.n_agents, len(sc.maneuvers)
         p = cfg.planner
         self.H, self.c = p.horizon, p.decision_clocks
+        if cfg.mismatch.enabled and model.mismatch is None:
+            raise ValueError("mismatch.enabled needs a calibrated model (jaxrisk.intent.from_config.intent_model); "
+                             "set [mismatch] enabled = false to run without the mismatch signal")
         if spec.name == "acceleration_based" and cfg.kind != "left_turn":
             raise ValueError("acceleration_based is defined for the left turn only")
         self.planner = spec.planner()
@@ -192,6 +198,7 @@ class ClosedLoop:
         states = self.kernels.reset(keys)
         log.positions[:, 0] = np.asarray(self.kernels.positions(states))
         log_prior = jnp.broadcast_to(self.uniform_prior, (b, self.n) + self.uniform_prior.shape)
+        hold = jnp.zeros((b, self.n), jnp.int32)
         committed = jnp.zeros((b,), bool)
         planner = self.planner is not None
         job = self.search_job() if planner else None
@@ -208,7 +215,8 @@ class ClosedLoop:
                     break
                 live_idx = np.flatnonzero(live)
                 t0 = time.perf_counter()
-                log_prior, preds, probs, _ = self.kernels.perceive(self.model, states, log_prior, self.fixed, self.target)
+                seen = self.kernels.perceive(self.model, states, log_prior, hold, self.fixed, self.target)
+                log_prior, preds, probs, hold = seen.log_post, seen.prediction, seen.maneuver_probs, seen.hold
                 actions = np.array(self.kernels.fallback(states), np.int32)
                 pieces = []
                 if planner:
@@ -218,6 +226,7 @@ class ClosedLoop:
                     acc_actions, committed = self._accel_rule(states, committed)
                     actions = np.asarray(acc_actions, np.int32)
                 log.maneuver_probs[live, k] = np.asarray(probs)[live]
+                log.flagged[live, k] = np.asarray(seen.flagged)[live]
                 log.jax_ms[k] = (time.perf_counter() - t0) * 1e3
                 searches = []
                 for rows, built in pieces:  # pieces in order, each searched as soon as it is built

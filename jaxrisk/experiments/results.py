@@ -74,7 +74,9 @@ class ClaimedRisk(JsonRecord):
 @dataclass(frozen=True)
 class RowSummary(JsonRecord):
     """One row of Table 1 (``results.json["rows"][k]``): rates with exact (Clopper-Pearson)
-    95 % intervals, completion time over successful trials, planning time, claims, fallbacks."""
+    95 % intervals, completion time over successful trials, planning time, claims, fallbacks;
+    flagged_agent_step_rate: share of the live (trial, step, agent) triples the model-mismatch
+    signal flagged, trials_flagged: trials with at least one (None in results written before it)."""
 
     planner: str
     risk_bound: float | None
@@ -92,6 +94,8 @@ class RowSummary(JsonRecord):
     claimed_exec_risk: ClaimedRisk
     max_pruned_mass: float
     min_distance_m_median: float
+    flagged_agent_step_rate: float | None = None
+    trials_flagged: int | None = None
 
     _nested = {"completion_time_s": SampleStats, "planning_time_ms": PlanningTime,
                "claimed_exec_risk": ClaimedRisk}
@@ -166,7 +170,8 @@ class TrialRecords:
     maneuvers, agent_mask (B, n). Per step (B, T), padded past a trial's end (action -1):
     action int8, exec_risk (claimed; NaN when none), feasible, search_ms, nodes_expanded,
     pruned_mass, jax_share_ms (the step's batched JAX time divided among its live trials);
-    maneuver_probs (B, T, n, M); positions (B, T + 1, V, 2) from reset on.
+    maneuver_probs (B, T, n, M); positions (B, T + 1, V, 2) from reset on; flagged (B, T, n)
+    bool, the agents the model-mismatch signal flagged (all False in chunks written before it).
     """
 
     outcome: Any
@@ -185,6 +190,7 @@ class TrialRecords:
     maneuver_probs: Any
     positions: Any
     jax_share_ms: Any
+    flagged: Any = None
 
     @property
     def trials(self) -> int:

@@ -42,7 +42,7 @@ DEFAULT_CHUNK = 250
 PER_TRIAL_KEYS = ("outcome", "completion_time_s", "fallback_steps", "steps", "min_distance_m", "agent_maneuver",
                   "agent_mask")
 PER_STEP_KEYS = ("action", "exec_risk", "feasible", "search_ms", "nodes_expanded", "pruned_mass", "maneuver_probs",
-                 "positions")
+                 "flagged", "positions")
 
 
 def versions() -> dict:
@@ -86,6 +86,9 @@ def load_row(row_dir: Path) -> TrialRecords:
         widths = [(0, 0), (0, axis_len - x.shape[1])] + [(0, 0)] * (x.ndim - 2)
         return np.pad(x, widths, constant_values=np.nan if x.dtype.kind == "f" else fill)
 
+    for p in parts:  # chunks written before the mismatch signal: nothing flagged
+        if "flagged" not in p:
+            p["flagged"] = np.zeros(p["maneuver_probs"].shape[:3], bool)
     out = {}
     for key in parts[0]:
         if key == "first_trial":
@@ -144,7 +147,15 @@ def summarise(spec: PlannerSpec, data: TrialRecords, horizon_periods: int) -> Ro
             chained_trial_mean=float(claim.mean()) if bounded else None),
         max_pruned_mass=float(np.nanmax(np.where(live, data.pruned_mass, 0.0))),
         min_distance_m_median=float(np.median(data.min_distance_m)),
+        flagged_agent_step_rate=float(flagged_rate(data)),
+        trials_flagged=int((data.flagged & data.agent_mask[:, None, :]).any(axis=(1, 2)).sum()),
     )
+
+
+def flagged_rate(data: TrialRecords) -> float:
+    """Share of live agent-steps (step of a live trial, unmasked agent) the mismatch signal flagged."""
+    live = (data.action >= 0)[:, :, None] & data.agent_mask[:, None, :]
+    return float((data.flagged & live).sum() / max(live.sum(), 1))
 
 
 def run_sweep(cfg: ScenarioConfig, model: IntentModel, specs: list[PlannerSpec], *, trials: int, seed: int,

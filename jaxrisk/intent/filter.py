@@ -68,12 +68,16 @@ class IntentModel(NamedTuple):
       window: LikelihoodTables for w-point windows (schemes "window" and "paper").
       pair:   LikelihoodTables for 2-point windows (scheme "recursive").
       trans:  Transitions.
+      mismatch: a ``jaxrisk.intent.mismatch.MismatchCalibration`` (the threshold of the
+              model-mismatch signal), or None: nothing is flagged
+              (:func:`jaxrisk.intent.from_config.intent_model` attaches it).
     """
 
     lib: TubeLibrary
     window: LikelihoodTables
     pair: LikelihoodTables
     trans: Transitions
+    mismatch: object = None
 
 
 class FilterResult(NamedTuple):

@@ -6,12 +6,13 @@ import sys
 
 from ..config import ScenarioConfig
 from ..data.tracks import read_tracks
-from ..world.demos import generate_demonstrations, load_demonstrations
+from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, make_intent_model
+from .mismatch import MismatchCalibration, conformal_threshold, track_scores
 from .perception import horizon_periods
 from .tubes import TubeLibrary, build_library_from, load_library
 
-__all__ = ["demos_from_tracks", "fit_library", "horizon_periods", "intent_model", "library_for",
+__all__ = ["calibrate_mismatch", "demos_from_tracks", "fit_library", "horizon_periods", "intent_model", "library_for",
            "library_from_tracks"]
 
 
@@ -28,9 +29,32 @@ def fit_library(cfg: ScenarioConfig, demos) -> TubeLibrary:
                               tube_length=i.tube_length or None, cruise_axis=axis)
 
 
-def intent_model(cfg: ScenarioConfig, lib: TubeLibrary) -> IntentModel:
+def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, calibrate: bool | None = None) -> IntentModel:
+    """The recognizer of ``cfg`` on ``lib``; with ``mismatch.enabled`` (or ``calibrate``) the
+    mismatch signal is calibrated on ``cfg``'s nominal drivers (:func:`calibrate_mismatch`).
+    Build it from the config the tubes were fitted on: a closed loop on another world (the
+    shifted-driver test) reuses this model, threshold included."""
     i = cfg.intent
-    return make_intent_model(lib, window=i.window, successors=list(i.successors), switch_prob=i.switch_prob)
+    model = make_intent_model(lib, window=i.window, successors=list(i.successors), switch_prob=i.switch_prob)
+    if cfg.mismatch.enabled if calibrate is None else calibrate:
+        model = model._replace(mismatch=calibrate_mismatch(cfg, model))
+    return model
+
+
+def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:
+    """The split-conformal threshold of the mismatch score (:mod:`jaxrisk.intent.mismatch`) at
+    ``mismatch.false_alarm_rate``, from ``mismatch.calibration_per_maneuver`` rollouts per
+    maneuver of ``cfg``'s world (``mismatch.calibration_seed``), every window a closed loop sees
+    from t = 0 to h steps past each demonstration's end."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    m, h = cfg.mismatch, horizon_periods(cfg)
+    demos, tracks = demonstration_rollouts(cfg, m.calibration_seed, m.calibration_per_maneuver, h)
+    scores, valid = track_scores(model, tracks, demos.lengths, h)
+    s = scores[valid]
+    return MismatchCalibration(threshold=jnp.float32(conformal_threshold(s, m.false_alarm_rate)),
+                               false_alarm_rate=jnp.float32(m.false_alarm_rate), windows=jnp.int32(s.size))
 
 
 def library_for(cfg: ScenarioConfig, pfts: str | None = None, demos: str | None = None) -> TubeLibrary:

@@ -11,7 +11,8 @@ import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
 from ..config import ScenarioConfig
-from ..options import Scheme
+from ..options import MismatchResponse, Scheme
+from . import mismatch as mm
 from .filter import IntentModel, filter_step, maneuver_probabilities
 from .predict import Prediction, predict
 
@@ -22,7 +23,9 @@ class RecognizerSettings:
 
     window: w, observation window (control periods); scheme: filter scheme;
     horizon_periods: prediction horizon h (control periods); epsilon: discrete states below
-    this probability are pruned; max_branches: S, kept branches per agent.
+    this probability are pruned; max_branches: S, kept branches per agent; mismatch: the
+    model-mismatch response (:class:`jaxrisk.intent.mismatch.MismatchSettings`); dt: control
+    period (s), cov_floor: the tubes' covariance floor (m^2), both for the physics branch.
     """
 
     window: int
@@ -30,12 +33,17 @@ class RecognizerSettings:
     horizon_periods: int
     epsilon: float
     max_branches: int
+    mismatch: mm.MismatchSettings = mm.MismatchSettings(enabled=False)
+    dt: float = 0.2
+    cov_floor: float = 0.01
 
     @classmethod
     def from_config(cls, cfg: ScenarioConfig) -> RecognizerSettings:
         i = cfg.intent
         return cls(window=i.window, scheme=i.scheme, horizon_periods=horizon_periods(cfg),
-                   epsilon=i.epsilon, max_branches=i.max_branches)
+                   epsilon=i.epsilon, max_branches=i.max_branches,
+                   mismatch=mm.MismatchSettings.from_config(cfg), dt=cfg.world.control_period_s,
+                   cov_floor=i.cov_floor_m2)
 
 
 def horizon_periods(cfg: ScenarioConfig) -> int:
@@ -45,13 +53,20 @@ def horizon_periods(cfg: ScenarioConfig) -> int:
 
 class Perception(NamedTuple):
     """One agent's step: log_post (M, L) the filter's posterior (the next step's prior),
-    prediction (S branches), maneuver_probs (M,) of the distribution the prediction used,
-    fallback () bool (the filter fell back to its prior)."""
+    prediction (S branches; for a flagged agent, after the mismatch response), maneuver_probs
+    (M,) the recognized (or the baseline's fixed) maneuver distribution before any mismatch
+    response, fallback () bool (the filter fell back
+    to its prior), mismatch_score () (nats, :func:`jaxrisk.intent.mismatch.mismatch_score`),
+    flagged () bool (the agent is treated as unexplained this step), hold () int32 (the
+    mismatch hold counter: pass it to the next step)."""
 
     log_post: jax.Array
     prediction: Prediction
     maneuver_probs: jax.Array
     fallback: jax.Array
+    mismatch_score: jax.Array
+    flagged: jax.Array
+    hold: jax.Array
 
 
 def fixed_maneuver_posterior(log_post, mask, target):
@@ -64,13 +79,37 @@ def fixed_maneuver_posterior(log_post, mask, target):
 
 
 def perceive(model: IntentModel, settings: RecognizerSettings, log_prior, window,
-             fixed=False, target=None) -> Perception:
-    """Filter ``window`` (w, 2) from ``log_prior`` (M, L), then predict. Where ``fixed`` (a
-    bool, may be traced) the maneuver marginal is replaced by ``target`` (M,) before
-    predicting (the Conservative / Risky baselines, the oracle); ``target=None``: never."""
+             fixed=False, target=None, hold=None) -> Perception:
+    """Filter ``window`` (w, 2) from ``log_prior`` (M, L), score it for model mismatch, then
+    predict. Where ``fixed`` (a bool, may be traced) the maneuver marginal is replaced by
+    ``target`` (M,) before predicting (the Conservative / Risky baselines, the oracle);
+    ``target=None``: never. ``hold`` () int32: the previous step's ``Perception.hold`` (None:
+    0). A flagged agent (score above ``model.mismatch.threshold``, or within the hold) gets
+    ``settings.mismatch.response`` (:mod:`jaxrisk.intent.mismatch`); with the mismatch
+    disabled or no calibration in ``model`` nothing is flagged and the prediction is the tubes'."""
+    ms = settings.mismatch
+    window = jnp.asarray(window, model.lib.mean.dtype)
     fr = filter_step(model, log_prior, window, settings.scheme)
+    score = mm.mismatch_score(model, window)
+    hold = jnp.zeros((), jnp.int32) if hold is None else jnp.asarray(hold, jnp.int32)
+    if ms.enabled and model.mismatch is not None:
+        flagged, hold = mm.update_flag(score, model.mismatch.threshold, hold, ms.hold_steps)
+    else:
+        flagged, hold = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
+    respond = ms.enabled and model.mismatch is not None and ms.response != MismatchResponse.NONE
     used = fr.log_post
     if target is not None:
         used = jnp.where(fixed, fixed_maneuver_posterior(fr.log_post, model.lib.mask, target), used)
+    probs = maneuver_probabilities(used)
+    if respond and ms.response == MismatchResponse.UNIFORM:
+        num_m = model.lib.num_maneuvers
+        uniform = fixed_maneuver_posterior(used, model.lib.mask, jnp.full((num_m,), 1.0 / num_m))
+        used = jnp.where(flagged, uniform, used)
     pred = predict(model, used, window, settings.horizon_periods, settings.epsilon, settings.max_branches)
-    return Perception(fr.log_post, pred, maneuver_probabilities(used), fr.fallback)
+    if respond and ms.response == MismatchResponse.PHYSICS:
+        pred = mm.select(flagged, mm.add_physics_branch(pred, window, ms.physics_weight, settings.dt,
+                                                        settings.cov_floor, ms.physics_accel_std_mps2,
+                                                        ms.physics_lateral_std_mps), pred)
+    elif respond and ms.response == MismatchResponse.WIDEN:
+        pred = mm.select(flagged, mm.widen(pred, ms.widen_factor), pred)
+    return Perception(fr.log_post, pred, probs, fr.fallback, score, flagged, hold)

@@ -20,6 +20,7 @@ move (``keep_lane``: the same time budget drawn from the same style distribution
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import NamedTuple
 
@@ -104,6 +105,13 @@ def _rollout_fn(sc: Scenario, maneuver: int, slot: int, steps: int):
     return jax.jit(jax.vmap(run))
 
 
+@functools.lru_cache(maxsize=16)
+def _cached_rollout_fn(cfg: ScenarioConfig, maneuver: int, slot: int, steps: int):
+    """:func:`_rollout_fn` compiled once per config (demonstrations, held-out drivers and the
+    mismatch calibration roll out the same world)."""
+    return _rollout_fn(Scenario(cfg), maneuver, slot, steps)
+
+
 def _keys(seed: int, m: int, per_maneuver: int):
     base = jax.random.PRNGKey(seed)
     return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, m), i))(jnp.arange(per_maneuver))
@@ -127,7 +135,7 @@ def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, ex
     sc = Scenario(cfg)
     hist_all, pos_all, len_all, man_all, seed_all = [], [], [], [], []
     for m in range(len(cfg.agents.maneuvers)):
-        hist, pos, length = _rollout_fn(sc, m, _demo_slot(cfg, m), sc.max_steps)(_keys(seed, m, per_maneuver))
+        hist, pos, length = _cached_rollout_fn(cfg, m, _demo_slot(cfg, m), sc.max_steps)(_keys(seed, m, per_maneuver))
         hist_all.append(np.asarray(hist, np.float32))
         pos_all.append(np.asarray(pos, np.float32))
         len_all.append(np.asarray(length, np.int32))
@@ -145,7 +153,7 @@ def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, ex
         return demos, None
     steps = t_max + extra_steps
     if steps > sc.max_steps:  # continue past the world's time limit: roll out again, longer
-        pos = np.concatenate([np.asarray(_rollout_fn(sc, m, _demo_slot(cfg, m), steps)(
+        pos = np.concatenate([np.asarray(_cached_rollout_fn(cfg, m, _demo_slot(cfg, m), steps)(
             _keys(seed, m, per_maneuver))[1], np.float32) for m in range(len(cfg.agents.maneuvers))])
     tracks = np.concatenate([np.concatenate(hist_all)[:, :-1], pos[:, :steps]], axis=1)
     return demos, tracks

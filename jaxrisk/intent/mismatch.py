@@ -1,0 +1,197 @@
+"""Model mismatch: does the tube library explain what an agent is doing, and what to predict
+when it does not (README, *Model mismatch*).
+
+Signal. The mismatch score of a window (w, 2) is the negative log-likelihood of the window
+under its best-explaining discrete state,
+
+    score(window) = - max_{M, i usable} log p(window | M, i)        (nats; eq. 5, the filter's
+                                                                      own likelihood and frame)
+
+i.e. how well the single most plausible (maneuver, clock) of the library explains the last
+w observed positions (the same ``window_loglik`` the filter uses; a window with NaN/inf
+scores +inf). It is computed inside :func:`jaxrisk.intent.perception.perceive`, in the same
+jitted call as the filter and the prediction.
+
+Calibration (:func:`calibrate`). The score is compared with its distribution on nominal
+drivers: ``calibration_per_maneuver`` fresh world rollouts per maneuver of the config the
+tubes were fitted on, drawn with ``mismatch.calibration_seed`` (not the demonstrations'
+seed, so the scores are out-of-sample like a new driver's, and not the held-out seed, so the
+held-out drivers measure the false-alarm rate independently), each scored at every control
+period a closed loop observes it: from t = 0 (the window is then the world's constant-
+velocity history) to h steps past the end of its demonstration. The threshold is the
+split-conformal quantile: the ceil((n + 1)(1 - alpha))-th smallest of the n calibration
+scores, so a window exchangeable with the calibration windows exceeds it with probability
+at most ``alpha = mismatch.false_alarm_rate``. A window above the threshold is *flagged*.
+
+Hold. An agent stays flagged for ``hold_steps`` control periods after its last flagged
+window (a driver once seen outside the model is not trusted again on one good window).
+
+Responses (``mismatch.response``, :func:`respond`) for a flagged agent:
+
+* ``physics`` (default): the tube prediction keeps its S - 1 most likely branches, scaled by
+  (1 - q), and the last branch slot becomes a constant-velocity branch of mass
+  q = ``physics_weight``: mean x_now + v t from the newest observed velocity
+  v = (x_now - x_prev) / dt, covariance along the direction of motion
+  sigma0^2 + (a t^2 / 2)^2 (a = ``physics_accel_std_mps2``: an unknown constant acceleration)
+  and across it sigma0^2 + (l t)^2 (l = ``physics_lateral_std_mps``), sigma0^2 the tubes'
+  covariance floor. Below 0.5 m/s the direction is that of the most likely tube branch's
+  motion over the horizon, or, if that is below 0.5 m too, the along-track spread in every
+  direction. The dropped S-th branch's mass joins ``pruned_mass`` (the planner counts it as
+  failure). The branch's maneuver labels are the most likely tube branch's.
+* ``widen``: every branch's Cholesky factor times ``widen_factor`` (covariances times its square).
+* ``uniform``: the maneuver marginal is replaced by uniform before predicting (clocks kept),
+  the Conservative baseline's belief for that agent.
+* ``none``: flag only; the prediction is the tubes'.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..config import ScenarioConfig
+from ..options import MismatchResponse
+from .likelihood import window_is_finite, window_loglik
+from .predict import Prediction, _chol_2x2
+from .tubes import cruise_frame
+
+MIN_SPEED = 0.5
+"""m/s (and m over the horizon): below this the physics branch takes its direction from the tubes."""
+
+
+class MismatchCalibration(NamedTuple):
+    """The fitted part of the mismatch signal (a pytree; ``IntentModel.mismatch``).
+
+    Fields (all arrays):
+      threshold:       () float32, score above which a window is flagged (nats).
+      false_alarm_rate: () float32, the alpha it was calibrated at.
+      windows:         () int32, number of calibration windows n.
+    """
+
+    threshold: jax.Array
+    false_alarm_rate: jax.Array
+    windows: jax.Array
+
+
+@dataclass(frozen=True)
+class MismatchSettings:
+    """The static part (from ``[mismatch]``): response kind, hold, physics-branch and widening
+    parameters (module docstring). ``enabled`` False: no score is thresholded, nothing flagged."""
+
+    enabled: bool = True
+    response: MismatchResponse = MismatchResponse.PHYSICS
+    hold_steps: int = 5
+    physics_weight: float = 0.5
+    physics_accel_std_mps2: float = 1.0
+    physics_lateral_std_mps: float = 0.3
+    widen_factor: float = 3.0
+
+    @classmethod
+    def from_config(cls, cfg: ScenarioConfig) -> MismatchSettings:
+        m = cfg.mismatch
+        return cls(enabled=m.enabled, response=m.response,
+                   hold_steps=int(round(m.hold_s / cfg.world.control_period_s)),
+                   physics_weight=m.physics_weight, physics_accel_std_mps2=m.physics_accel_std_mps2,
+                   physics_lateral_std_mps=m.physics_lateral_std_mps, widen_factor=m.widen_factor)
+
+
+def mismatch_score(model, window) -> jax.Array:
+    """() float32 score of one window (w, 2) in world coordinates (module docstring)."""
+    window = jnp.asarray(window, model.lib.mean.dtype)
+    framed = cruise_frame(model.lib, window)[0]
+    ll = window_loglik(model.window, framed)
+    best = jnp.max(jnp.where(jnp.isfinite(ll), ll, -jnp.inf))
+    return jnp.where(window_is_finite(window) & jnp.isfinite(best), -best, jnp.inf)
+
+
+def update_flag(score, threshold, hold, hold_steps: int):
+    """(flagged now (), next hold counter ()): the window is flagged when score > threshold,
+    and the agent stays flagged ``hold_steps`` control periods after its last flagged window."""
+    raw = score > threshold
+    counter = jnp.where(raw, hold_steps + 1, jnp.maximum(jnp.asarray(hold, jnp.int32) - 1, 0))
+    return counter > 0, counter.astype(jnp.int32)
+
+
+def physics_branch(window, horizon: int, dt: float, cov_floor: float, accel_std: float, lateral_std: float,
+                   tube_direction):
+    """Constant-velocity mean (h, 2) and Cholesky factors (h, 2, 2) from the newest velocity of
+    ``window`` (module docstring); ``tube_direction`` (2,) is used below ``MIN_SPEED``."""
+    v = (window[-1] - window[-2]) / dt
+    speed = jnp.linalg.norm(v)
+    tube_len = jnp.linalg.norm(tube_direction)
+    moving = speed > MIN_SPEED
+    has_dir = moving | (tube_len > MIN_SPEED)
+    u = jnp.where(moving, v / jnp.maximum(speed, 1e-6), tube_direction / jnp.maximum(tube_len, 1e-6))
+    u = jnp.where(has_dir, u, jnp.array([1.0, 0.0], window.dtype))
+    tau = jnp.arange(1, horizon + 1, dtype=window.dtype) * dt
+    along = cov_floor + (0.5 * accel_std * tau**2) ** 2
+    across = jnp.where(has_dir, cov_floor + (lateral_std * tau) ** 2, along)
+    uu = jnp.outer(u, u)
+    cov = along[:, None, None] * uu + across[:, None, None] * (jnp.eye(2, dtype=window.dtype) - uu)
+    mean = window[-1] + tau[:, None] * v
+    return mean, _chol_2x2(cov)
+
+
+def add_physics_branch(pred: Prediction, window, weight: float, dt: float, cov_floor: float, accel_std: float,
+                       lateral_std: float) -> Prediction:
+    """The ``physics`` response: the last branch slot becomes the constant-velocity branch of
+    mass ``weight``, the others are scaled by 1 - weight (module docstring)."""
+    horizon = pred.mean.shape[1]
+    direction = pred.mean[0, -1] - window[-1]
+    mean, chol = physics_branch(window, horizon, dt, cov_floor, accel_std, lateral_std, direction)
+    keep = 1.0 - weight
+    dropped = pred.prob[-1]
+    prob = jnp.concatenate([keep * pred.prob[:-1], jnp.array([weight], pred.prob.dtype)])
+    return Prediction(prob=prob, maneuver=pred.maneuver.at[-1].set(pred.maneuver[0]),
+                      mean=pred.mean.at[-1].set(mean), chol=pred.chol.at[-1].set(chol),
+                      valid=pred.valid.at[-1].set(True), pruned_mass=keep * (pred.pruned_mass + dropped))
+
+
+def widen(pred: Prediction, factor: float) -> Prediction:
+    """The ``widen`` response: every Cholesky factor times ``factor``."""
+    return pred._replace(chol=pred.chol * factor)
+
+
+def select(flag, a: Prediction, b: Prediction) -> Prediction:
+    """``a`` where ``flag`` (a traced bool), else ``b``."""
+    return jax.tree.map(lambda x, y: jnp.where(flag, x, y), a, b)
+
+
+# --- calibration (host side) -------------------------------------------------------------------
+
+
+def track_scores(model, tracks, lengths, extra_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Scores (N, J) of every window a closed loop sees along tracks (N, w - 1 + T, 2) (the
+    layout of :func:`jaxrisk.world.demos.demonstration_rollouts`), and valid (N, J): step j
+    < length + extra_steps."""
+    w = model.window.window
+    tracks = np.asarray(tracks, np.float32)
+    steps = tracks.shape[1] - w + 1
+    idx = np.arange(steps)[:, None] + np.arange(w)[None, :]
+    score = jax.jit(jax.vmap(jax.vmap(lambda win: mismatch_score(model, win))))
+    out = np.concatenate([np.asarray(score(jnp.asarray(tracks[k:k + 64][:, idx])))
+                          for k in range(0, len(tracks), 64)])
+    valid = np.arange(steps)[None, :] < (np.asarray(lengths)[:, None] + extra_steps)
+    return out, valid
+
+
+def conformal_threshold(scores: np.ndarray, alpha: float) -> float:
+    """The ceil((n + 1)(1 - alpha))-th smallest score (+inf if that exceeds n)."""
+    s = np.sort(np.asarray(scores, np.float64).ravel())
+    k = math.ceil((s.size + 1) * (1.0 - alpha))
+    return float("inf") if k > s.size else float(s[k - 1])
+
+
+def held_flags(raw: np.ndarray, valid: np.ndarray, hold_steps: int) -> np.ndarray:
+    """Host-side replay of :func:`update_flag` along each track: raw (N, J) bool -> (N, J) bool."""
+    out = np.zeros_like(raw)
+    counter = np.zeros(raw.shape[0], np.int64)
+    for j in range(raw.shape[1]):
+        counter = np.where(raw[:, j], hold_steps + 1, np.maximum(counter - 1, 0))
+        out[:, j] = counter > 0
+    return out & valid
