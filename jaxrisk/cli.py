@@ -82,9 +82,17 @@ def _plugin_ref(text: str) -> str:
 
 
 def _model(args, cfg):
+    """The recognizer: tubes fitted on (and the mismatch signal calibrated on) ``--model-config``'s
+    world when given (the shifted-driver test: drivers unlike the demonstrations), else ``cfg``'s."""
     from .intent.from_config import intent_model, library_for
 
-    return intent_model(cfg, library_for(cfg, getattr(args, "pfts", None), getattr(args, "demos", None)))
+    model_cfg = cfg
+    if getattr(args, "model_config", None):
+        model_cfg = load_config(args.model_config)
+        if model_cfg.kind != cfg.kind or model_cfg.agents.maneuvers != cfg.agents.maneuvers:
+            raise ConfigError(f"--model-config {args.model_config} is a {model_cfg.kind} world; --config "
+                              f"{args.config} is a {cfg.kind} one")
+    return intent_model(model_cfg, library_for(model_cfg, getattr(args, "pfts", None), getattr(args, "demos", None)))
 
 
 def _cmd_fit(args) -> int:
@@ -116,7 +124,8 @@ def _cmd_sweep(args) -> int:
         print(f"{row.label:<32} success {100 * row.success_rate:6.2f} % "
               f"[{100 * row.success_ci95[0]:.2f}, {100 * row.success_ci95[1]:.2f}]  "
               f"completion {'-' if ct is None else f'{ct:.2f} s'}  fallback steps {row.fallback_steps}  "
-              f"planning median {row.planning_time_ms.median:.2f} ms")
+              f"planning median {row.planning_time_ms.median:.2f} ms  flagged agent-steps "
+              f"{100 * row.flagged_agent_step_rate:.2f} %")
     print(f"wrote {args.out}/results.json and trials.csv ({res.wall_time_s:.1f} s)")
     return 0
 
@@ -282,6 +291,10 @@ def _add_sweep_commands(sub) -> None:
         s.add_argument("--trials", type=argtypes.positive_int, default=None, help="default: experiment.trials")
         s.add_argument("--seed", type=int, default=None, help="default: experiment.seed")
         s.add_argument("--pfts", default=None, help="tube library .npz (default: fit on generated demos)")
+        s.add_argument("--model-config", default=None,
+                       help="the world whose demonstrations the tubes are fitted on and the mismatch signal is "
+                            "calibrated on (default: --config); e.g. --config left_turn_shifted --model-config "
+                            "left_turn runs drivers unlike the demonstrations")
         s.add_argument("--chunk", type=argtypes.positive_int, default=250, help="trials per chunk written to disk")
         s.add_argument("--resume", action="store_true", help="continue an interrupted sweep in --out")
         s.add_argument("--out", required=True)

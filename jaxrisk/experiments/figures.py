@@ -199,10 +199,19 @@ def plot_trial(cfg, data: dict, trial: int, label: str, out: str | Path) -> None
         for m, name in enumerate(cfg.agents.maneuvers):
             ax_p.plot(t, probs[:, j, m], color=COLOURS[m], ls=("-", "--", ":", "-.")[j % 4],
                       label=f"agent {j + 1}: {name}")
-    ax_p.set_ylim(-0.05, 1.05)
+    flagged = getattr(data, "flagged", None)
+    title = "maneuver probabilities the planner used"
+    if flagged is not None and flagged[trial, :steps].any():
+        for j in range(flagged.shape[2]):
+            f = flagged[trial, :steps, j] & data.agent_mask[trial, j]
+            if f.any():  # model mismatch: the agent's prediction carried the safe response
+                ax_p.scatter(t[f], np.full(f.sum(), 1.0 + 0.04 * (j + 1)), marker="|", s=60, color="crimson",
+                             label=f"agent {j + 1}: flagged (model mismatch)")
+        title += "; | = agent flagged by the mismatch signal"
+    ax_p.set_ylim(-0.05, 1.05 + 0.04 * (probs.shape[1] + 1))
     ax_p.set_xlabel("time [s]")
     ax_p.set_ylabel("probability")
-    ax_p.set_title("maneuver probabilities the planner used")
+    ax_p.set_title(title, fontsize=9)
     ax_p.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     Path(out).parent.mkdir(parents=True, exist_ok=True)

@@ -8,6 +8,10 @@ closed-loop sweeps chunk by chunk instead of starting over):
 2. intent evaluation, ``OUT/<scenario>/intent.json``;
 3. Table 1: ``OUT/<scenario>/results.json`` and ``trials.csv`` for the paper's rows, and one
    trial figure per scenario (``figures/trial_*.png``);
+3b. model mismatch: ``OUT/<scenario>/mismatch.json`` (the mismatch signal's calibration, false
+   alarms on the held-out nominal drivers, detection on shifted ones) and the shifted-driver
+   sweep ``OUT/<scenario>_shifted/`` (the ``<scenario>_shifted`` config's drivers, planned with the
+   tubes and calibration of the nominal world; rows ``SHIFTED_ROWS``);
 4. the risk-bound sweep (Fig. 5), ``OUT/risk_sweep/risk_sweep.json`` and
    ``figures/risk_sweep.png``;
 5. the planning-time profile (Fig. 7), ``OUT/profile/planning_time.json`` and
@@ -30,6 +34,7 @@ from ..intent.from_config import fit_library, intent_model
 from ..world.demos import generate_demonstrations, save_demonstrations
 from .figures import PAPER_FIG5, plot_scenario, plot_trial
 from .intent_eval import PAPER_TESTS, evaluate, summary_line
+from .mismatch_eval import evaluate_mismatch
 from .planners import PlannerSpec
 from .profile import run_profile
 from .refine_report import run_refine_report
@@ -44,6 +49,13 @@ PAPER_TABLE1 = {
     "lane_change": {("conservative", 0.001): (100.0, 26.74), ("risky", 0.001): (28.6, 19.20),
                     ("ours", 0.001): (100.0, 24.67), ("ours", 0.01): (99.8, 23.19)},
 }
+
+SHIFTED_ROWS = {
+    "left_turn": [("conservative", 0.001), ("risky", 0.001), ("acceleration_based", None), ("ours", 0.001)],
+    "lane_change": [("conservative", 0.001), ("ours", 0.001)],
+}
+"""The shifted-driver sweep's rows (at the Table 1 trial count): every Table 1 row of the left turn;
+the two rows with a stated target in the lane change, whose rows take ten times as long."""
 
 
 @dataclass(frozen=True)
@@ -121,6 +133,17 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
         plot_trial(cfg, data, 0, ours.label, figures_dir / f"trial_{name}.png")
         timings[f"{name}_table1"] = time.perf_counter() - t0
 
+        t0 = _step(f"{name}: model mismatch (shifted drivers, tubes of the nominal world)")
+        shifted = load_config(f"{name}_shifted")
+        mism = evaluate_mismatch(cfg, model, demos, shifted)
+        (out / name / "mismatch.json").write_text(json.dumps(mism, indent=2))
+        print(f"{name}: mismatch threshold {mism['threshold_nats']:.2f} nats, held-out false alarms "
+              f"{100 * mism['heldout']['flagged_with_hold_rate']:.2f} % of windows (with hold)", flush=True)
+        shifted_specs = [PlannerSpec(p, b) for p, b in SHIFTED_ROWS[name]]
+        run_sweep(shifted, model, shifted_specs, trials=n, seed=cfg.experiment.seed, out_dir=out / f"{name}_shifted",
+                  resume=True)
+        timings[f"{name}_shifted"] = time.perf_counter() - t0
+
         if name == "left_turn":
             t0 = _step("left_turn: risk-bound sweep (Fig. 5)")
             run_risk_sweep(cfg, model, PAPER_FIG5["risk_bound"], trials=n, seed=cfg.experiment.seed,
@@ -171,6 +194,61 @@ def _table1(out: Path, name: str) -> list[str]:
     return lines + [""]
 
 
+def _rate_ci(row) -> str:
+    lo, hi = row["collision_ci95"]
+    return f"{_pct(row['collision_rate'])} [{_pct(lo)}, {_pct(hi)}]"
+
+
+def _claim(row) -> str:
+    c = row["claimed_exec_risk"]["chained_trial_mean"]
+    return "-" if c is None else f"{100 * c:.3f}"
+
+
+def mismatch_section(out: Path) -> list[str]:
+    """Report section: the mismatch signal (``mismatch.json``) and claimed against observed
+    near-collision rates on nominal and shifted drivers, side by side."""
+    lines = ["## Model mismatch", "",
+             "Tubes fitted and the mismatch signal calibrated on the nominal world; the shifted rows run the "
+             "`<scenario>_shifted` drivers (every driver range 2.5 times as wide) against them. Claimed: the mean "
+             "of the chained per-trial execution risks the planner claimed (%); observed: near-collision rate % "
+             "[95 % CI]; flagged: share of live agent-steps the mismatch signal flagged.", "",
+             "| scenario | held-out false alarms % of windows (with hold) | threshold nats | shifted windows flagged % "
+             "| faster than every demonstration: flagged at first window |",
+             "|---|---|---|---|---|"]
+    for name in CONFIGS:
+        path = out / name / "mismatch.json"
+        if not path.exists():
+            continue
+        m = json.loads(path.read_text())
+        fast = m.get("shifted", {}).get("faster_than_every_demonstration", {})
+        ff = fast.get("flagged_at_first_window")
+        ff_text = "-" if ff is None else f"{100 * ff:.0f} % of {fast['tracks']}"
+        lines.append(f"| {name} | {100 * m['heldout']['flagged_window_rate']:.2f} "
+                     f"({100 * m['heldout']['flagged_with_hold_rate']:.2f}) | {m['threshold_nats']:.2f} | "
+                     f"{100 * m['shifted']['flagged_with_hold_rate']:.1f} | "
+                     f"{ff_text} |")
+    lines += ["", "| scenario | planner | Δ | nominal claimed % | nominal observed % [95 % CI] | nominal flagged % "
+                  "| shifted claimed % | shifted observed % [95 % CI] | shifted flagged % | shifted fallback steps "
+                  "| shifted success % | shifted completion s |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name in CONFIGS:
+        nominal, shifted = out / name / "results.json", out / f"{name}_shifted" / "results.json"
+        if not (nominal.exists() and shifted.exists()):
+            continue
+        nom = {(r["planner"], r["risk_bound"]): r for r in json.loads(nominal.read_text())["rows"]}
+        for r in json.loads(shifted.read_text())["rows"]:
+            n = nom.get((r["planner"], r["risk_bound"]))
+            ct = r["completion_time_s"]["mean"]
+            flag = lambda x: "-" if x is None or x.get("flagged_agent_step_rate") is None else \
+                f"{100 * x['flagged_agent_step_rate']:.2f}"
+            lines.append(
+                f"| {name} | {r['planner']} | {'-' if r['risk_bound'] is None else r['risk_bound']} | "
+                f"{'-' if n is None else _claim(n)} | {'-' if n is None else _rate_ci(n)} | {flag(n)} | "
+                f"{_claim(r)} | {_rate_ci(r)} | {flag(r)} | {r['fallback_steps']} | {_pct(r['success_rate'])} | "
+                f"{'-' if ct is None else f'{ct:.2f}'} |")
+    return lines + [""]
+
+
 def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL) -> str:
     lines = ["# jaxrisk reproduction report", "",
              "Generated by `jaxrisk reproduce`; every number below is read from the JSON files next to this "
@@ -198,6 +276,7 @@ def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL) 
     lines += ["", "## Table 1", ""]
     for name in CONFIGS:
         lines += _table1(out, name)
+    lines += mismatch_section(out)
     sweep = json.loads((out / "risk_sweep" / "risk_sweep.json").read_text())
     lines += ["## Risk-bound sweep (Fig. 5, left turn)", "",
               "| Δ | success % [95 % CI] | paper % | completion s | paper s | observed near-collision rate "

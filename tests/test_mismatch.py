@@ -1,0 +1,195 @@
+"""The model-mismatch signal and its responses (jaxrisk.intent.mismatch, README *Model mismatch*)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrisk.config import ConfigError, Range, load_config, replace
+from jaxrisk.experiments.loop import TrialLog
+from jaxrisk.experiments.sweep import load_row, save_chunk
+from jaxrisk.intent import filter as flt
+from jaxrisk.intent import mismatch as mm
+from jaxrisk.intent.from_config import fit_library, intent_model
+from jaxrisk.intent.perception import RecognizerSettings, perceive
+from jaxrisk.options import MismatchResponse
+from jaxrisk.world.scenario import Scenario
+
+from .conftest import clean_library
+
+W = 5
+H = 8
+
+
+# --- responses on a hand-made library (no world, fast) ------------------------------------------
+
+
+def _settings(response, **kw):
+    return RecognizerSettings(window=W, scheme="window", horizon_periods=H, epsilon=1e-4, max_branches=6,
+                              mismatch=mm.MismatchSettings(enabled=True, response=response, hold_steps=0, **kw),
+                              dt=0.2, cov_floor=0.01)
+
+
+@pytest.fixture(scope="module")
+def toy_model():
+    model = flt.make_intent_model(clean_library(), W, successors=["east", "hold", "east"])
+    # A window moving east at 10 m/s, 1 m per clock, at half the tubes' 2 m per clock.
+    return model._replace(mismatch=mm.MismatchCalibration(jnp.float32(20.0), jnp.float32(0.01), jnp.int32(1)))
+
+
+EAST_SLOW = np.stack([np.arange(W, dtype=np.float32) * 1.0, np.zeros(W, np.float32)], -1)
+EAST_TUBE = np.stack([np.arange(W, dtype=np.float32) * 2.0, np.zeros(W, np.float32)], -1)
+WEST_FAST = np.stack([-np.arange(W, dtype=np.float32) * 4.0, np.zeros(W, np.float32)], -1) + 50.0
+
+
+def test_score_is_minus_the_best_state_loglik(toy_model):
+    from jaxrisk.intent.likelihood import window_loglik
+
+    ll = np.asarray(window_loglik(toy_model.window, jnp.asarray(WEST_FAST)))
+    assert float(mm.mismatch_score(toy_model, WEST_FAST)) == pytest.approx(-ll[np.isfinite(ll)].max(), rel=1e-6)
+    assert float(mm.mismatch_score(toy_model, EAST_TUBE)) < float(mm.mismatch_score(toy_model, WEST_FAST))
+    bad = EAST_TUBE.copy()
+    bad[2, 0] = np.nan
+    assert float(mm.mismatch_score(toy_model, bad)) == np.inf
+
+
+def test_physics_response_adds_the_constant_velocity_branch(toy_model):
+    prior = flt.uniform_log_prior(toy_model.lib)
+    plain = perceive(toy_model, _settings(MismatchResponse.NONE), prior, WEST_FAST)
+    seen = perceive(toy_model, _settings(MismatchResponse.PHYSICS, physics_weight=0.5,
+                                         physics_accel_std_mps2=1.0, physics_lateral_std_mps=0.3), prior, WEST_FAST)
+    assert bool(plain.flagged) and bool(seen.flagged)
+    p, q = plain.prediction, seen.prediction
+    # S - 1 tube branches scaled by 1 - q; the last slot is the constant-velocity branch of mass q.
+    np.testing.assert_allclose(q.prob[:-1], 0.5 * p.prob[:-1], rtol=1e-6)
+    assert float(q.prob[-1]) == pytest.approx(0.5)
+    assert float(q.pruned_mass) == pytest.approx(0.5 * float(p.pruned_mass + p.prob[-1]), abs=1e-6)
+    assert float(jnp.sum(q.prob) + q.pruned_mass) == pytest.approx(1.0, abs=1e-5)
+    tau = np.arange(1, H + 1) * 0.2
+    v = np.array([-20.0, 0.0])  # 4 m per 0.2 s, westward
+    np.testing.assert_allclose(q.mean[-1], WEST_FAST[-1] + tau[:, None] * v, atol=1e-4)
+    cov = np.einsum("tab,tcb->tac", q.chol[-1], q.chol[-1])
+    np.testing.assert_allclose(cov[:, 0, 0], 0.01 + (0.5 * tau**2) ** 2, rtol=1e-5)  # along the motion
+    np.testing.assert_allclose(cov[:, 1, 1], 0.01 + (0.3 * tau) ** 2, rtol=1e-5)     # across it
+    np.testing.assert_allclose(cov[:, 0, 1], 0.0, atol=1e-6)
+    np.testing.assert_array_equal(q.maneuver[-1], p.maneuver[0])
+    # Tube branches and everything else unchanged.
+    np.testing.assert_array_equal(q.mean[:-1], p.mean[:-1])
+    np.testing.assert_array_equal(seen.log_post, plain.log_post)
+
+
+def test_unflagged_prediction_is_the_tubes(toy_model):
+    prior = flt.uniform_log_prior(toy_model.lib)
+    off = perceive(toy_model._replace(mismatch=None), _settings(MismatchResponse.PHYSICS), prior, EAST_TUBE)
+    for response in MismatchResponse:
+        seen = perceive(toy_model, _settings(response), prior, EAST_TUBE)
+        assert not bool(seen.flagged)
+        jax.tree.map(np.testing.assert_array_equal, seen.prediction, off.prediction)
+
+
+def test_widen_and_uniform_responses(toy_model):
+    prior = flt.uniform_log_prior(toy_model.lib)
+    plain = perceive(toy_model, _settings(MismatchResponse.NONE), prior, EAST_SLOW)
+    assert bool(plain.flagged)
+    wide = perceive(toy_model, _settings(MismatchResponse.WIDEN, widen_factor=3.0), prior, EAST_SLOW)
+    np.testing.assert_allclose(wide.prediction.chol, 3.0 * plain.prediction.chol, rtol=1e-6)
+    np.testing.assert_array_equal(wide.prediction.mean, plain.prediction.mean)
+    uni = perceive(toy_model, _settings(MismatchResponse.UNIFORM), prior, EAST_SLOW)
+    pred = uni.prediction
+    first = np.asarray(pred.maneuver[:, 0])
+    mass = [float(jnp.sum(jnp.where(first == m, pred.prob, 0.0))) for m in range(3)]
+    assert max(mass) - min(mass) < 0.05  # each maneuver ~1/3 (up to pruning), not the recognised belief
+    assert max(np.asarray(plain.maneuver_probs)) > 0.6
+
+
+def test_hold_keeps_a_flag_and_host_replay_agrees():
+    scores = jnp.array([0.0, 9.0, 0.0, 0.0, 0.0, 9.0, 0.0])
+    hold, got = jnp.int32(0), []
+    for s in scores:
+        f, hold = mm.update_flag(s, 5.0, hold, 2)
+        got.append(bool(f))
+    assert got == [False, True, True, True, False, True, True]
+    raw = np.asarray(scores > 5.0)[None]
+    np.testing.assert_array_equal(mm.held_flags(raw, np.ones_like(raw), 2)[0], got)
+
+
+def test_conformal_threshold_bounds_the_false_alarm_rate():
+    rng = np.random.default_rng(0)
+    cal, test = rng.normal(size=2000), rng.normal(size=200_000)
+    for alpha in (0.01, 0.002):
+        thr = mm.conformal_threshold(cal, alpha)
+        assert np.mean(test > thr) < alpha + 3 * np.sqrt(alpha / len(cal))
+    assert mm.conformal_threshold(np.zeros(10), 0.01) == np.inf  # too few windows for that alpha
+
+
+# --- the left-turn world --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lt_setup(left_turn_cfg, lt_demos):
+    cfg = replace(left_turn_cfg, mismatch=dataclasses.replace(left_turn_cfg.mismatch, calibration_per_maneuver=30))
+    return cfg, intent_model(cfg, fit_library(cfg, lt_demos))
+
+
+def _flags_along(cfg, model, world_cfg, seed, maneuver, steps):
+    sc = Scenario(world_cfg)
+    settings = RecognizerSettings.from_config(cfg)
+    state = sc.reset(jax.random.PRNGKey(seed), maneuver=jnp.array([maneuver]))
+    step = jax.jit(lambda st: sc.step(st, 0))  # the ego waits at its stop line
+    agent = jax.jit(lambda p, w, k: perceive(model, settings, p, w, hold=k))
+    prior, hold, flags = flt.uniform_log_prior(model.lib), jnp.int32(0), []
+    for _ in range(steps):
+        seen = agent(prior, state.history[1], hold)
+        prior, hold = seen.log_post, seen.hold
+        flags.append(bool(seen.flagged))
+        state = step(state)
+    return flags
+
+
+def test_agent_faster_than_every_demonstration_is_flagged_at_once(lt_setup, lt_demos):
+    cfg, model = lt_setup
+    fastest = np.linalg.norm(lt_demos.positions[:, 1] - lt_demos.positions[:, 0], axis=-1).max() / 0.2
+    assert fastest < 14.5
+    fast = replace(cfg, left_turn=dataclasses.replace(cfg.left_turn, agent_speed_mps=Range(16.0, 16.0),
+                                                      hesitation_prob=0.0))
+    # Stated: flagged from its first window (t = 0, the world's constant-velocity history) and at
+    # every step of its first 2 s.
+    assert all(_flags_along(cfg, model, fast, seed=0, maneuver=0, steps=10))
+
+
+def test_nominal_agents_are_not_flagged(lt_setup):
+    cfg, model = lt_setup
+    for maneuver in (0, 1):
+        assert not any(_flags_along(cfg, model, cfg, seed=0, maneuver=maneuver, steps=40))
+
+
+def test_response_is_a_validated_option(tmp_path, left_turn_cfg):
+    from jaxrisk.config import SHIPPED
+
+    text = (SHIPPED / "left_turn.toml").read_text().replace('response = "physics"', 'response = "pray"')
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match="mismatch.response"):
+        load_config(path)
+    assert load_config("left_turn_shifted").left_turn.agent_speed_mps == Range(8.8, 16.2)
+    assert load_config("lane_change_shifted").kind == "lane_change"
+
+
+def test_chunks_without_flags_still_load(tmp_path):
+    log = TrialLog(2, 3, 1, 2, 2)
+    log.action[:] = 0
+    for k, v in dict(outcome=np.zeros(2, np.int8), completion_time_s=np.ones(2), fallback_steps=np.zeros(2, int),
+                     steps=np.full(2, 3), min_distance_m=np.ones(2), agent_maneuver=np.zeros((2, 1), int),
+                     agent_mask=np.ones((2, 1), bool)).items():
+        setattr(log, k, v)
+    log.flagged[1, 2, 0] = True
+    save_chunk(tmp_path / "new" / "chunk_0000.npz", log, 0)
+    assert load_row(tmp_path / "new").flagged.sum() == 1
+    old = dict(np.load(tmp_path / "new" / "chunk_0000.npz"))
+    del old["flagged"]
+    (tmp_path / "old").mkdir()
+    np.savez(tmp_path / "old" / "chunk_0000.npz", **old)
+    data = load_row(tmp_path / "old")
+    assert data.flagged.shape == (2, 3, 1) and not data.flagged.any()
