@@ -142,6 +142,11 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
         shifted_specs = [PlannerSpec(p, b) for p, b in SHIFTED_ROWS[name]]
         run_sweep(shifted, model, shifted_specs, trials=n, seed=cfg.experiment.seed, out_dir=out / f"{name}_shifted",
                   resume=True)
+        ours_shifted = next(s for s in shifted_specs if s.name == "ours")
+        data = load_row(out / f"{name}_shifted" / "chunks" / ours_shifted.row)
+        flagged = (data.flagged & data.agent_mask[:, None, :]).any(axis=(1, 2)).nonzero()[0]
+        plot_trial(shifted, data, int(flagged[0]) if len(flagged) else 0, ours_shifted.label,
+                   figures_dir / f"trial_{name}_shifted.png")
         timings[f"{name}_shifted"] = time.perf_counter() - t0
 
         if name == "left_turn":
