@@ -11,13 +11,14 @@ import numpy as np
 from ..config import ScenarioConfig
 from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
 from ..options import TrackFrame
-from ..world.demos import generate_demonstrations, load_demonstrations
+from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, library_intent_model
+from .mismatch import MismatchCalibration, conformal_threshold, track_scores
 from .perception import horizon_periods
 from .tubes import START_FRAME, TubeLibrary, build_library_from, load_library, travel_axis_of
 from .windows import TrackSplit, split_tracks
 
-__all__ = ["check_library_frame", "check_tracks_frame", "default_frame", "demos_from_tracks",
+__all__ = ["calibrate_mismatch", "check_library_frame", "check_tracks_frame", "default_frame", "demos_from_tracks",
            "fit_library", "horizon_periods", "intent_model", "library_for",
            "library_from_tracks", "read_config_tracks", "scenario_travel_axis", "split_track_set"]
 
@@ -108,13 +109,35 @@ def fit_library(cfg: ScenarioConfig, demos, *, source: str = "", progress: bool 
 
 
 def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "extrapolate",
-                 cov_source: str = "displacement", successors=None) -> IntentModel:
+                 cov_source: str = "displacement", successors=None, calibrate: bool | None = None) -> IntentModel:
     """The recognizer of ``cfg`` on ``lib``: the config's window, successors and switch
     probability, and every parameter a refined library carries (its temperature, and its
-    switch probability when it learned one; :func:`jaxrisk.intent.filter.library_intent_model`)."""
+    switch probability when it learned one; :func:`jaxrisk.intent.filter.library_intent_model`).
+    With ``mismatch.enabled`` (or ``calibrate``) the mismatch signal is calibrated on ``cfg``'s
+    nominal drivers (:func:`calibrate_mismatch`). Build it from the config the tubes were fitted
+    on: a closed loop on another world (the shifted-driver test) reuses this model, threshold
+    included."""
     i = cfg.intent
     succ = list(i.successors) if successors is None else successors
-    return library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
+    model = library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
+    if cfg.mismatch.enabled if calibrate is None else calibrate:
+        model = model._replace(mismatch=calibrate_mismatch(cfg, model))
+    return model
+
+
+def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:
+    """The split-conformal threshold of the mismatch score (:mod:`jaxrisk.intent.mismatch`) at
+    ``mismatch.false_alarm_rate``, from ``mismatch.calibration_per_maneuver`` rollouts per
+    maneuver of ``cfg``'s world (``mismatch.calibration_seed``), every window a closed loop sees
+    from t = 0 to h steps past each demonstration's end."""
+    import jax.numpy as jnp
+
+    m, h = cfg.mismatch, horizon_periods(cfg)
+    demos, tracks = demonstration_rollouts(cfg, m.calibration_seed, m.calibration_per_maneuver, h)
+    scores, valid = track_scores(model, tracks, demos.lengths, h)
+    s = scores[valid]
+    return MismatchCalibration(threshold=jnp.float32(conformal_threshold(s, m.false_alarm_rate)),
+                               false_alarm_rate=jnp.float32(m.false_alarm_rate), windows=jnp.int32(s.size))
 
 
 def load_checked_library(cfg: ScenarioConfig, pfts) -> TubeLibrary:
