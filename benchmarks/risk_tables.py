@@ -1,9 +1,11 @@
 """Benchmark: compile time and median run time of one risk-table call (lane-change sizes).
 
 n = 3 agents, M = 3 maneuvers, S = 32 branches, |A| = 3 ego actions, c = 12 control periods per
-decision step, H in {1, 2, 3}, K in {512, 1024}, B in {1, 100} trials per call; B > 1 both as
-``jax.vmap(risk_tables)`` ("vmap") and as ``risk_tables_batched`` (lax.map over trials, "map").
-Draw generation (once per session under common random numbers) is timed separately.
+decision step, H in {1, 2, 3}, B in {1, 100} trials per call; B > 1 both as
+``jax.vmap(risk_tables)`` ("vmap") and as ``risk_tables_batched`` (lax.map over trials, "map");
+estimators ``--settings NAME:RESOLUTION ...`` (default Monte Carlo with K in {512, 1024} draws
+and the polar quadrature with N in {16, 32} directions). Node generation (once per session under
+common random numbers) is timed separately.
 
     .venv/bin/python -m benchmarks.risk_tables --json results/risk_tables.json
 """
@@ -20,8 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrisk.intent.predict import Prediction
-from jaxrisk.risk.montecarlo import agent_branch_draws
-from jaxrisk.risk.tables import risk_tables, risk_tables_batched
+from jaxrisk.risk.tables import estimator_nodes, risk_tables, risk_tables_batched
 
 N_AGENTS, N_MANEUVERS, N_BRANCHES, N_ACTIONS, STEPS_PER_DECISION = 3, 3, 32, 3, 12
 CONTROL_PERIOD_S, SAFETY_DISTANCE_M, LANE_WIDTH_M = 0.2, 2.5, 3.5
@@ -74,10 +75,15 @@ def timed(fn, repeats):
     return first, statistics.median(runs), min(runs)
 
 
-def bench(horizon, num_samples, batch, mode, repeats):
+def setting(text):
+    name, _, resolution = text.partition(":")
+    return name, int(resolution)
+
+
+def bench(horizon, estimator, num_samples, batch, mode, repeats):
     rng = np.random.default_rng(horizon * 1000 + batch)
-    draws = agent_branch_draws(jax.random.key(0), N_AGENTS, N_BRANCHES, num_samples)
-    static = dict(num_maneuvers=N_MANEUVERS, steps_per_decision=STEPS_PER_DECISION, horizon=horizon)
+    draws = estimator_nodes(estimator, jax.random.key(0), N_AGENTS, N_BRANCHES, num_samples)
+    static = dict(num_maneuvers=N_MANEUVERS, steps_per_decision=STEPS_PER_DECISION, horizon=horizon, estimator=estimator)
     mask = jnp.ones((batch, N_AGENTS), bool)
     egos = jnp.asarray(np.stack([ego_paths(horizon, rng) for _ in range(batch)]))
     preds = jax.tree.map(lambda *x: jnp.stack(x), *[prediction(horizon, rng) for _ in range(batch)])
@@ -92,7 +98,7 @@ def bench(horizon, num_samples, batch, mode, repeats):
     compile_s = time.perf_counter() - start
     _, run_s, best_s = timed(lambda: compiled(egos, preds, mask), repeats)
     return dict(
-        horizon=horizon, num_samples=num_samples, batch=batch, mode=mode, repeats=repeats, compile_s=compile_s,
+        horizon=horizon, estimator=estimator, num_samples=num_samples, batch=batch, mode=mode, repeats=repeats, compile_s=compile_s,
         run_ms=1e3 * run_s, run_ms_min=1e3 * best_s, run_ms_per_trial=1e3 * run_s / batch,
     )
 
@@ -102,26 +108,28 @@ def main():
     parser.add_argument("--json", help="write results to this path")
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--horizons", type=int, nargs="+", default=[1, 2, 3])
-    parser.add_argument("--samples", type=int, nargs="+", default=[512, 1024])
+    parser.add_argument("--settings", type=setting, nargs="+",
+                        default=[("montecarlo", 512), ("montecarlo", 1024), ("polar", 16), ("polar", 32)],
+                        help="estimator:resolution (K draws for montecarlo, N directions for polar)")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 100])
     args = parser.parse_args()
     machine = dict(processor=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), backend=jax.default_backend(), jax=jax.__version__)
     machine["load_avg_1min_at_start"] = os.getloadavg()[0]
     print(f"machine: {machine}  (timings are inflated when other processes share the cores)")
     rows = []
-    for num_samples in args.samples:
-        first, run, _ = timed(lambda: agent_branch_draws(jax.random.key(0), N_AGENTS, N_BRANCHES, num_samples), args.repeats)
-        rows.append(dict(kind="draws", num_samples=num_samples, first_call_s=first, run_ms=1e3 * run))
-        print(f"draws K={num_samples:5d}: first call {first:.2f} s, run {1e3 * run:.2f} ms (once per session)")
+    for estimator, num_samples in args.settings:
+        first, run, _ = timed(lambda: estimator_nodes(estimator, jax.random.key(0), N_AGENTS, N_BRANCHES, num_samples), args.repeats)
+        rows.append(dict(kind="draws", estimator=estimator, num_samples=num_samples, first_call_s=first, run_ms=1e3 * run))
+        print(f"nodes {estimator:10s} {num_samples:5d}: first call {first:.2f} s, run {1e3 * run:.2f} ms (once per session)")
     for horizon in args.horizons:
-        for num_samples in args.samples:
+        for estimator, num_samples in args.settings:
             for batch, mode in [(b, m) for b in args.batches for m in (["single"] if b == 1 else ["vmap", "map"])]:
                 # Large batches at long horizons take seconds per call: fewer repeats keep the run short.
                 repeats = args.repeats if batch * N_ACTIONS**horizon <= 300 else max(3, args.repeats // 5)
-                row = bench(horizon, num_samples, batch, mode, repeats)
+                row = bench(horizon, estimator, num_samples, batch, mode, repeats)
                 rows.append(dict(kind="table", **row))
                 print(
-                    f"H={horizon} K={num_samples:5d} B={batch:4d} {mode:6s}: compile {row['compile_s']:.2f} s, "
+                    f"H={horizon} {estimator:10s} {num_samples:5d} B={batch:4d} {mode:6s}: compile {row['compile_s']:.2f} s, "
                     f"run median {row['run_ms']:.2f} ms (min {row['run_ms_min']:.2f}; {row['run_ms_per_trial']:.2f} ms/trial)"
                 )
     if args.json:

@@ -140,8 +140,15 @@ class IntentConfig:
 
 @dataclass(frozen=True)
 class RiskConfig:
-    samples: int = _f(512, 1, 1 << 20)
+    estimator: str = "montecarlo"  # "montecarlo" (samples draws) or "polar" (directions; jaxrisk.risk.polar)
+    samples: int = _f(512, 1, 1 << 20, doc="K, Monte Carlo draws per agent branch")
+    directions: int = _f(32, 2, 1 << 16, doc="N, polar-quadrature directions per agent branch (even)")
     seed: int = _f(0, 0, None)
+
+    @property
+    def resolution(self) -> int:
+        """Nodes per agent branch of the configured estimator (K draws or N directions)."""
+        return self.directions if self.estimator == "polar" else self.samples
 
 
 @dataclass(frozen=True)
@@ -190,6 +197,7 @@ SOLVERS = ("rao_star", "exact")
 SCHEMES = ("window", "recursive", "paper")
 REFERENCES = ("medoid", "first", "longest")
 FRAMES = ("start", "cruise")
+ESTIMATORS = ("montecarlo", "polar")  # jaxrisk.risk.tables.ESTIMATORS
 
 
 def _type_name(tp) -> str:
@@ -310,6 +318,9 @@ def _validate(cfg: ScenarioConfig) -> None:
              f"intent.successors has {len(i.successors)} entries for {len(a.maneuvers)} maneuvers")
     for k, s in enumerate(i.successors):
         _require(s in a.maneuvers or s == "hold", f"intent.successors[{k}] = {s!r} is not a maneuver or 'hold'")
+    r = cfg.risk
+    _require(r.estimator in ESTIMATORS, f"risk.estimator = {r.estimator!r} must be one of {ESTIMATORS}")
+    _require(r.directions % 2 == 0, f"risk.directions = {r.directions} must be even (the error estimate halves it)")
     _require(cfg.planner.solver in SOLVERS, f"planner.solver = {cfg.planner.solver!r} must be one of {SOLVERS}")
     h_steps = round(i.horizon_s / cfg.world.control_period_s)
     _require(h_steps >= cfg.planner.horizon * cfg.planner.decision_clocks,

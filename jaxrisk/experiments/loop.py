@@ -43,7 +43,7 @@ from ..intent.predict import predict
 from ..planner.search import solve
 from ..planner.vehicle import PlanningTables, VehicleProblem, make_planning_tables, problem_args
 from ..planner.workers import worker_pool
-from ..risk.montecarlo import agent_branch_draws
+from ..risk.tables import estimator_nodes
 from ..world.scenario import Scenario
 
 PLANNERS = ("ours", "ours_exact", "conservative", "risky", "acceleration_based")
@@ -223,8 +223,8 @@ class ClosedLoop:
         self.fixed = jnp.bool_(target is not None)
         self.target = jnp.full((self.M,), 1.0 / self.M) if target is None else target
         self._perceive, self._tables, self._step, self._reset, self._positions, self._fallback = _compiled(cfg)
-        self.draws = agent_branch_draws(jax.random.PRNGKey(cfg.risk.seed), self.n, cfg.intent.max_branches,
-                                        cfg.risk.samples)
+        self.draws = estimator_nodes(cfg.risk.estimator, jax.random.PRNGKey(cfg.risk.seed), self.n,
+                                     cfg.intent.max_branches, cfg.risk.resolution)
         self._accel_rule = jax.jit(self._acceleration_rule)
         self.uniform_prior = uniform_log_prior(model.lib)
 

@@ -56,7 +56,7 @@ from ..config import ScenarioConfig, load_config, replace
 from ..intent.filter import filter_step, uniform_log_prior
 from ..intent.from_config import fit_library, horizon_steps, intent_model
 from ..intent.predict import predict
-from ..risk.montecarlo import agent_branch_draws
+from ..risk.tables import estimator_nodes
 from ..world.demos import generate_demonstrations
 from ..world.scenario import Scenario
 from .search import SOLVERS
@@ -156,7 +156,8 @@ def planning_case(cfg: ScenarioConfig, model, scenario: Scenario | None = None,
 
     predict_all = jax.jit(jax.vmap(one))
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
-    draws = agent_branch_draws(jax.random.key(cfg.risk.seed), sc.n_agents, i.max_branches, cfg.risk.samples)
+    draws = estimator_nodes(cfg.risk.estimator, jax.random.key(cfg.risk.seed), sc.n_agents, i.max_branches,
+                            cfg.risk.resolution)
     return PlanningCase(cfg, sc, build, predict_all, draws, distribution)
 
 

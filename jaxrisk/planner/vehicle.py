@@ -69,16 +69,18 @@ def make_planning_tables(scenario: Scenario, horizon: int, clocks: int):
     """Jitted ``(state, pred, draws) -> PlanningTables`` for one trial (vmap it for B trials).
 
     pred: ``Prediction`` with a leading agent axis (n, ...), its horizon h >= horizon * clocks;
-    draws: (n, S, K, 2) standard normals shared by all calls (common random numbers).
+    draws: (n, S, K, 2) nodes of the configured estimator (``scenario.cfg.risk.estimator``;
+    ``risk.tables.estimator_nodes``), shared by all calls (common random numbers).
     """
     seqs = jnp.asarray(action_sequences(len(scenario.actions), horizon))
     num_maneuvers = len(scenario.maneuvers)
     safety = scenario.cfg.world.safety_distance_m
+    estimator = scenario.cfg.risk.estimator
 
     def build(state: WorldState, pred: Prediction, draws):
         paths, s = jax.vmap(lambda q: scenario.ego_rollout(state, q, clocks))(seqs)
         table = risk_tables(paths, pred, state.mask[1:], draws, safety, num_maneuvers=num_maneuvers,
-                            steps_per_decision=clocks, horizon=horizon)
+                            steps_per_decision=clocks, horizon=horizon, estimator=estimator)
         return PlanningTables(risk=table, ego_s=s[:, clocks - 1::clocks], ego_s0=state.kin.s[0],
                               valid_actions=scenario.ego_action_valid(state))
 

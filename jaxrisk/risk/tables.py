@@ -29,6 +29,22 @@ which for a single branch is R(1-R)/(K beta): binomial on the K*beta surviving s
 0/0 -> 0 arises when the group has no mass or no sample survived to step d; either way the
 planner multiplies the entry by a zero probability of reaching it.
 
+Polar quadrature (``estimator="polar"``, ``draws`` holds N unit directions per branch,
+``polar.agent_branch_directions``). Per branch, ego prefix q at depth d and direction, the ray's
+union of the near-collision intervals over control periods 0..(d+1)c-1 is kept in slots
+(``polar.insert_interval``; the slots of prefix q continue those of its parent q // A), and
+mu_d(q) is its Rayleigh measure averaged over directions (``polar``). Then exactly as above,
+  alpha_s = mu_d(q) - mu_{d-1}(q // A),   beta_s = 1 - mu_{d-1}(q // A)      (mu_{-1} = 0),
+the set of first hits in step d being the difference of two nested sets on every ray. The same
+ratio is formed with the even-indexed half of the directions; ``step_risk_se`` then holds the
+error estimate
+  |R_N - R_{N/2}| + (sum_g p_s E_d + R sum_g p_s E_{d-1}) / D + (1 + R) tau sum_g p_s / D,
+with D = sum_g p_s beta_s, E_d the measure a ray's slots filled when it met more than SLOTS separate
+pieces (an over-estimate, accumulated exactly) and tau = exp(-R_MAX^2/2) the truncated mass: an
+estimate of the quadrature's error, not a standard error (there is no sampling). The skip test
+below uses z_max = R_MAX, which makes it exact for the quadrature too: a skipped block has no
+point of the disk |z| <= R_MAX within d_s of any ego path, so every ray's interval is empty.
+
 Exact chaining for the planner. With step_risk r_d and the survival-conditioned child probability
   P(g' | g, no collision before d+1) = prefix_surv_prob[d+1, g'] / sum_{children g'' of g} prefix_surv_prob[d+1, g'']
 the recursion er = r + (1 - r) sum_g' P(g' | ...) er(g') reproduces the mixture's total risk
@@ -55,7 +71,24 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrisk.intent.predict import Prediction
-from jaxrisk.risk.montecarlo import window_hits
+from jaxrisk.risk import polar
+from jaxrisk.risk.montecarlo import agent_branch_draws, window_hits
+
+ESTIMATORS = ("montecarlo", "polar")
+"""``risk.estimator`` values: K shared-over-time Monte Carlo draws per branch (``montecarlo``) or
+the polar quadrature with N directions per branch (``polar``); both read one (n, S, K|N, 2) array
+of nodes, built once per session by ``estimator_nodes``."""
+
+
+def estimator_nodes(estimator: str, key: jax.Array, num_agents: int, num_branches: int, resolution: int) -> jax.Array:
+    """The (n, S, R, 2) nodes ``risk_tables`` reads: standard-normal draws (R = K samples) for
+    ``montecarlo``, unit directions with a fixed random shift (R = N directions) for ``polar``.
+    Deterministic in ``key``: reuse the array across calls (common random numbers)."""
+    if estimator == "montecarlo":
+        return agent_branch_draws(key, num_agents, num_branches, resolution)
+    if estimator == "polar":
+        return polar.agent_branch_directions(key, num_agents, num_branches, resolution)
+    raise ValueError(f"unknown risk estimator {estimator!r}; expected one of {ESTIMATORS}")
 
 
 class RiskTable(NamedTuple):
@@ -123,6 +156,8 @@ SKIP_BLOCK = 8
 """Branches per skip test: the tables loop over blocks of this many branches of one agent and
 skip a block that no draw can bring near the ego (``far_from_every_path``)."""
 
+POLAR_SKIP_BLOCK = int(__import__("os").environ.get("PSB", "8"))
+
 ROUNDING_MARGIN_M = 1e-3
 """Slack (m) on the skip test for float32 rounding of the distances it bounds (about 1e-5 m at
 the few hundred metres of a scenario)."""
@@ -135,7 +170,8 @@ def far_from_every_path(ego_paths, mean, chol, valid, safety_sq, z_max):
     |z| among each branch's draws. With x_t = m_t + L_t z, |x_t - e_t| >= |m_t - e_t| - ||L_t||_F |z|
     (the Frobenius norm bounds the largest singular value), so when |m_t - e_t| - d exceeds
     ||L_t||_F z_max at every step no draw can hit: the skip is exact for the given draws and
-    changes no number of the tables. Unlike the paper's code, which returned zero whenever the
+    changes no number of the tables (for the polar quadrature z_max = R_MAX, the radius it
+    integrates over, so the same argument holds for every ray). Unlike the paper's code, which returned zero whenever the
     mean distance exceeded d, this holds however wide the tube is. Non-finite inputs are never
     far (the full computation flags them).
     """
@@ -159,8 +195,50 @@ def _first_hit_stats(hits, num_actions):
     return jnp.stack(alphas, axis=-1), jnp.stack(betas, axis=-1)
 
 
-def _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, steps_per_decision, horizon):
+def _branch_window_measures(ego_paths, mean, chol, directions, safety_sq, num_actions, horizon, steps_per_decision):
+    """Polar counterpart of ``_branch_window_hits``: per depth d, for the A^(d+1) distinct ego
+    prefixes, (mu_d with all N directions, mu_d with the even-indexed N/2), each (A^(d+1),)."""
+    c = steps_per_decision
+    (bx, by), bb = polar.ray_geometry(chol, directions)
+    finite_agent = polar.agent_finite(mean, chol)
+    hull = polar.empty_hull((1, directions.shape[0]))
+    out = []
+    for d in range(horizon):
+        hull = jax.tree.map(lambda x: jnp.repeat(x, num_actions, axis=0), hull)
+        window = slice(d * c, (d + 1) * c)
+        hull = polar.sweep_window(
+            hull, ego_paths[:: num_actions ** (horizon - 1 - d), window], mean[window], (bx[window], by[window]),
+            bb[window], finite_agent[window], safety_sq,
+        )
+        out.append(polar.ray_sums(hull))
+    return tuple(out)
+
+
+def _per_sequence(measures, num_actions):
+    """Per-depth values (..., A^(d+1)) of nested ego prefixes spread to the P sequences: (value at
+    depth d of the sequence's prefix, value at depth d-1 of its parent prefix (0 at d = 0)), each
+    (..., P, H)."""
+    horizon = len(measures)
+    previous = jnp.zeros(measures[0].shape[:-1] + (1,), jnp.float32)
+    current, parents = [], []
+    for d, mu in enumerate(measures):
+        stride = num_actions ** (horizon - 1 - d)
+        current.append(jnp.repeat(mu, stride, axis=-1))
+        parents.append(jnp.repeat(jnp.repeat(previous, num_actions, axis=-1), stride, axis=-1))
+        previous = mu
+    return jnp.stack(current, axis=-1), jnp.stack(parents, axis=-1)
+
+
+def _first_hit_measures(measures, num_actions):
+    """alpha, beta (..., P, H) from per-depth union measures (..., A^(d+1)) of nested sets."""
+    mu, parent = _per_sequence(measures, num_actions)
+    return jnp.clip(mu - parent, 0.0, 1.0), 1.0 - parent
+
+
+def _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, steps_per_decision, horizon, estimator="montecarlo"):
     """Static shape checks at trace time; returns the number of ego actions A."""
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"unknown risk estimator {estimator!r}; expected one of {ESTIMATORS}")
     if horizon < 1 or steps_per_decision < 1 or num_maneuvers < 1:
         raise ValueError(f"horizon, steps_per_decision, num_maneuvers must be >= 1, got {horizon}, {steps_per_decision}, {num_maneuvers}")
     num_seq, periods, two = ego_paths.shape
@@ -178,10 +256,12 @@ def _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, steps_per_decis
         raise ValueError(f"agent_mask must be ({n},), got {agent_mask.shape}")
     if draws.ndim != 4 or draws.shape[:2] != (n, s) or draws.shape[3] != 2:
         raise ValueError(f"draws must be (n={n}, S={s}, K, 2), got {draws.shape}")
+    if estimator == "polar" and draws.shape[2] % 2:
+        raise ValueError(f"the polar estimator needs an even number of directions (its error estimate uses the half rule), got {draws.shape[2]}")
     return num_actions
 
 
-@functools.partial(jax.jit, static_argnames=("num_maneuvers", "steps_per_decision", "horizon"))
+@functools.partial(jax.jit, static_argnames=("num_maneuvers", "steps_per_decision", "horizon", "estimator"))
 def risk_tables(
     ego_paths: jax.Array,
     pred: Prediction,
@@ -192,6 +272,7 @@ def risk_tables(
     num_maneuvers: int,
     steps_per_decision: int,
     horizon: int,
+    estimator: str = "montecarlo",
 ) -> RiskTable:
     """Build the ``RiskTable`` for one planning problem (vmap over a leading trial axis for B).
 
@@ -200,12 +281,15 @@ def risk_tables(
       pred: ``Prediction`` with a leading agent axis: prob (n,S), maneuver (n,S,h) int32,
         mean (n,S,h,2), chol (n,S,h,2,2), valid (n,S) bool, pruned_mass (n,); h >= H*c.
       agent_mask: (n,) bool, False for padded agents.
-      draws: (n, S, K, 2) float32 standard-normal draws, ``agent_branch_draws(key, n, S, K)``
-        (common random numbers: reuse the same array across calls; K = draws.shape[2]).
+      draws: (n, S, K, 2) float32 nodes of the estimator, ``estimator_nodes``: standard-normal
+        draws ``agent_branch_draws(key, n, S, K)`` for ``montecarlo``, unit directions
+        ``polar.agent_branch_directions(key, n, S, N)`` for ``polar`` (common random numbers:
+        reuse the same array across calls).
       safety_distance: () float, d_s in metres (traced: sweeping it does not recompile).
-      num_maneuvers: M (static); steps_per_decision: c (static); horizon: H (static).
+      num_maneuvers: M (static); steps_per_decision: c (static); horizon: H (static);
+      estimator: "montecarlo" or "polar" (static; module docstring).
     """
-    num_actions = _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, steps_per_decision, horizon)
+    num_actions = _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, steps_per_decision, horizon, estimator)
     n, s = pred.prob.shape
     periods = horizon * steps_per_decision
     num_samples = draws.shape[2]
@@ -215,15 +299,14 @@ def risk_tables(
     labels = pred.maneuver[:, :, : periods : steps_per_decision]  # (n, S, H): maneuver at d*c
     safety_sq = jnp.asarray(safety_distance, jnp.float32) ** 2
 
-    window = functools.partial(
-        _branch_window_hits,
-        num_actions=num_actions,
-        horizon=horizon,
-        steps_per_decision=steps_per_decision,
-    )
+    kernel = _branch_window_measures if estimator == "polar" else _branch_window_hits
+    window = functools.partial(kernel, num_actions=num_actions, horizon=horizon, steps_per_decision=steps_per_decision)
     per_block = jax.vmap(window, in_axes=(None, 0, 0, 0, None))
     valid = pred.valid & agent_mask[:, None]
-    z_max = jnp.max(jnp.linalg.norm(draws, axis=-1), axis=-1)  # (n, S)
+    if estimator == "polar":
+        z_max = jnp.full((n, s), polar.R_MAX, jnp.float32)  # the disk the quadrature integrates over
+    else:
+        z_max = jnp.max(jnp.linalg.norm(draws, axis=-1), axis=-1)  # (n, S)
 
     def block_hits(a):
         m, l, z, ok, zm = a
@@ -235,11 +318,15 @@ def risk_tables(
     # depth's hits, which otherwise XLA fuses into every consumer and recomputes once per deeper
     # depth; and the cond inside it really skips the sampling of a block that cannot come near
     # (padding and pruned branches included).
-    block = math.gcd(s, SKIP_BLOCK)
+    block = math.gcd(s, POLAR_SKIP_BLOCK if estimator == "polar" else SKIP_BLOCK)
     blocks = lambda x: x.reshape((n * s // block, block) + x.shape[2:])
     hits = jax.lax.map(block_hits, jax.tree.map(blocks, (mean, chol, draws, valid, z_max)))
-    hits = tuple(x.reshape((n, s) + x.shape[2:]) for x in hits)
-    alpha, beta = _first_hit_stats(hits, num_actions)  # (n, S, P, H)
+    hits = jax.tree.map(lambda x: x.reshape((n, s) + x.shape[2:]), hits)
+    if estimator == "polar":
+        alpha, beta = _first_hit_measures(tuple(h[0] for h in hits), num_actions)  # (n, S, P, H)
+        alpha_half, beta_half = _first_hit_measures(tuple(h[1] for h in hits), num_actions)
+    else:
+        alpha, beta = _first_hit_stats(hits, num_actions)  # (n, S, P, H)
 
     labels_ok = jnp.all((labels >= 0) & (labels < num_maneuvers), axis=-1)
     prob_ok = jnp.isfinite(pred.prob)
@@ -256,12 +343,20 @@ def risk_tables(
     has_den = den > 0
     safe_den = jnp.where(has_den, den, 1.0)
     ratio = jnp.where(has_den, num / safe_den, 0.0)
-    var_terms = (
-        group_sum(alpha * (1.0 - alpha), group_w2)
-        - 2.0 * ratio * group_sum(alpha * (1.0 - beta), group_w2)
-        + ratio**2 * group_sum(beta * (1.0 - beta), group_w2)
-    )
-    se = jnp.where(has_den, jnp.sqrt(jnp.clip(var_terms, 0.0, None) / num_samples) / safe_den, 0.0)
+    if estimator == "polar":
+        half_den = group_sum(beta_half, group_w)
+        safe_half = jnp.where(half_den > 0, half_den, 1.0)
+        ratio_half = jnp.where(half_den > 0, group_sum(alpha_half, group_w) / safe_half, 0.0)
+        truncation = (1.0 + ratio) * polar.TRUNCATION_MASS * jnp.sum(group_w, axis=1)[:, None]
+        err = jnp.abs(ratio - ratio_half) + truncation / safe_den
+        se = jnp.where(has_den, err, 0.0)
+    else:
+        var_terms = (
+            group_sum(alpha * (1.0 - alpha), group_w2)
+            - 2.0 * ratio * group_sum(alpha * (1.0 - beta), group_w2)
+            + ratio**2 * group_sum(beta * (1.0 - beta), group_w2)
+        )
+        se = jnp.where(has_den, jnp.sqrt(jnp.clip(var_terms, 0.0, None) / num_samples) / safe_den, 0.0)
 
     masked = ~agent_mask
     code_zero = jnp.zeros((codes_total,), jnp.float32).at[0].set(1.0)
@@ -282,7 +377,7 @@ def risk_tables(
     )
 
 
-@functools.partial(jax.jit, static_argnames=("num_maneuvers", "steps_per_decision", "horizon", "batch_size"))
+@functools.partial(jax.jit, static_argnames=("num_maneuvers", "steps_per_decision", "horizon", "batch_size", "estimator"))
 def risk_tables_batched(
     ego_paths: jax.Array,
     pred: Prediction,
@@ -294,6 +389,7 @@ def risk_tables_batched(
     steps_per_decision: int,
     horizon: int,
     batch_size: int | None = None,
+    estimator: str = "montecarlo",
 ) -> RiskTable:
     """``risk_tables`` for B trials in one call: every input and output gains a leading B axis.
 
@@ -311,5 +407,6 @@ def risk_tables_batched(
         num_maneuvers=num_maneuvers,
         steps_per_decision=steps_per_decision,
         horizon=horizon,
+        estimator=estimator,
     )
     return jax.lax.map(lambda trial: one(*trial), (ego_paths, pred, agent_mask), batch_size=batch_size)
