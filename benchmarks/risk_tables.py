@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrisk.intent.predict import Prediction
+from jaxrisk.risk import polar
 from jaxrisk.risk.tables import estimator_nodes, risk_tables, risk_tables_batched
 
 N_AGENTS, N_MANEUVERS, N_BRANCHES, N_ACTIONS, STEPS_PER_DECISION = 3, 3, 32, 3, 12
@@ -112,8 +113,12 @@ def main():
                         default=[("montecarlo", 512), ("montecarlo", 1024), ("polar", 16), ("polar", 32)],
                         help="estimator:resolution (K draws for montecarlo, N directions for polar)")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 100])
+    parser.add_argument("--hull-steps", type=int, default=None,
+                        help="polar.HULL_STEPS for this run (default: the module's)")
     args = parser.parse_args()
-    machine = dict(processor=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), backend=jax.default_backend(), jax=jax.__version__)
+    if args.hull_steps:
+        polar.HULL_STEPS = args.hull_steps  # before anything is traced
+    machine = dict(hull_steps=polar.HULL_STEPS, processor=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), backend=jax.default_backend(), jax=jax.__version__)
     machine["load_avg_1min_at_start"] = os.getloadavg()[0]
     print(f"machine: {machine}  (timings are inflated when other processes share the cores)")
     rows = []

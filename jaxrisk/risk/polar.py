@@ -18,13 +18,15 @@ numbers are deterministic (common random numbers: same state, same risk) and, ov
 unbiased. The angular integrand is continuous with square-root kinks where a ray is tangent to
 an ellipse, so the rule's error falls about as N^-1.5 (against K^-0.5 for Monte Carlo).
 
-Union along a ray. The intervals are merged in time order into ``SLOTS`` disjoint slots
-(static shapes, no sort). An interval that overlaps slots joins them; one that overlaps none
-takes a free slot; when none is free (the ray meets more than SLOTS separate pieces of U) it is
-merged with its nearest slot, which fills the gap between them: the measure is then an
-over-estimate (conservative) by at most the filled measure, which is accumulated exactly and
-reported in the error estimate. With one slot per ray the estimate is the measure of the
-"radial hull" of U; two slots are exact on every ray that crosses U in at most two pieces.
+Union along a ray. Each step's set on a ray is one interval (E_t is convex); the union of T of
+them needs care with static shapes and no sort. The steps are grouped in runs of ``HULL_STEPS``
+consecutive control periods (never across a decision step in the tables); each run is replaced by
+the hull of its intervals, and the union of the hulls is measured exactly (``union_measure``:
+uncovered ends, O(G^2) comparisons for G hulls). Consecutive steps' intervals nearly always
+overlap, so the hull adds measure only where a ray leaves and re-enters the union within a run;
+it never removes any: the estimate is conservative per ray, and exact with ``HULL_STEPS = 1``.
+``benchmarks/risk_accuracy.py`` measures the excess against the exact union at the same
+directions.
 
 Truncation. Only |z| <= R_MAX counts (mass outside: exp(-R_MAX^2/2) = 1.5e-8 at R_MAX = 6), so
 a branch that no point of that disk brings within d_s of the ego has exactly zero risk and can
@@ -32,10 +34,10 @@ be skipped exactly (``tables.far_from_every_path`` with z_max = R_MAX).
 
 Error estimate (replaces the binomial standard error, which does not apply to a deterministic
 rule): ``|Q_N - Q_{N/2}|`` (the rule against its even-indexed half, both from the same
-evaluations) plus the overflow measure plus the truncation mass. For a rule with error ~ N^-p,
-p >= 1, the first term bounds Q_N's own error up to the constant 1/(2^p - 1) <= 1; it is an
-estimate, not a bound (``benchmarks/risk_accuracy.py`` measures how often it covers the true
-error).
+evaluations) plus the truncation mass. For a rule with error ~ N^-p, p >= 1, the first term
+exceeds Q_N's own angular error by the factor 2^p - 1 >= 1 on average; it is an estimate, not a
+bound, and it does not include the hulls' (conservative) excess; ``benchmarks/risk_accuracy.py``
+measures how often it covers the true error.
 
 Non-finite inputs: a step whose ego or agent numbers are not all finite covers the whole ray
 for every direction (risk 1, as every Monte Carlo draw counts as a hit there).
@@ -51,6 +53,9 @@ R_MAX = 6.0
 """Radius (in standard deviations of z) beyond which the quadrature ignores mass."""
 TRUNCATION_MASS = math.exp(-R_MAX**2 / 2)
 DEFAULT_NUM_DIRECTIONS = 32
+HULL_STEPS = 4
+"""Consecutive steps whose intervals along a ray are replaced by their hull (module docstring);
+read when a kernel is traced."""
 
 
 def ray_directions(key: jax.Array, num_directions: int) -> jax.Array:
@@ -112,50 +117,81 @@ def ray_intervals(ego, mean, b, bb, safety_sq, finite):
     return lo, hi
 
 
-def empty_hull(shape):
-    """Per ray (lo, hi): an empty hull (inf, -inf)."""
-    return jnp.full(shape, jnp.inf, jnp.float32), jnp.full(shape, -jnp.inf, jnp.float32)
-
-
-def hull_measure(hull):
-    """Per ray: Rayleigh measure of the hull [lo, hi] (0 when empty)."""
-    h_lo, h_hi = hull
-    return jnp.where(h_lo < h_hi, rayleigh_tail(h_lo) - rayleigh_tail(h_hi), 0.0)
-
-
 def agent_finite(mean, chol):
     """(T,) bool: the agent's mean and Cholesky factor at step t are finite."""
     return jnp.all(jnp.isfinite(mean), axis=-1) & jnp.all(jnp.isfinite(chol), axis=(-2, -1))
 
 
-def sweep_window(hull, ego, mean, b, bb, finite_agent, safety_sq):
-    """Add the intervals of T steps for Q ego paths to the per-ray hulls (Q, N).
+def window_hulls(ego, mean, b, bb, finite_agent, safety_sq):
+    """Per ray, the hulls of the intervals of consecutive groups of HULL_STEPS steps.
 
-    ego (Q, T, 2), mean (T, 2), b and bb (``ray_geometry``), finite_agent (T,) bool. The
-    intervals of all steps are computed in one vectorised pass and reduced over steps.
+    ego (Q, T, 2), mean (T, 2), b and bb (``ray_geometry``), finite_agent (T,) bool.
+    Returns lo, hi (Q, G, N) with G = ceil(T / HULL_STEPS); an empty hull is (inf, -inf).
     """
     finite = jnp.all(jnp.isfinite(ego), axis=-1) & finite_agent[None]  # (Q, T)
     lo, hi = ray_intervals(ego, mean, b, bb, safety_sq, finite)
-    return jnp.minimum(hull[0], jnp.min(lo, axis=-2)), jnp.maximum(hull[1], jnp.max(hi, axis=-2))
+    q, steps, n = lo.shape
+    groups = -(-steps // HULL_STEPS)
+    pad = groups * HULL_STEPS - steps
+    if pad:
+        lo = jnp.concatenate([lo, jnp.full((q, pad, n), jnp.inf, lo.dtype)], axis=1)
+        hi = jnp.concatenate([hi, jnp.full((q, pad, n), -jnp.inf, hi.dtype)], axis=1)
+    lo = jnp.min(lo.reshape(q, groups, HULL_STEPS, n), axis=2)
+    hi = jnp.max(hi.reshape(q, groups, HULL_STEPS, n), axis=2)
+    return lo, hi
 
 
-def ray_sums(hull):
-    """(measure with all N directions, with the even-indexed N/2), each (Q,), from one reduction."""
-    measure = hull_measure(hull)
+def union_measure(lo, hi):
+    """Rayleigh measure of the union of G intervals per ray, exactly; lo, hi (Q, G, N) -> (Q, N).
+
+    Without sorting: a left end that lies in no other interval (ties broken by index) starts a
+    piece of the union and a right end that lies in no other interval ends one, so the measure
+    is sum over uncovered left ends of exp(-lo^2/2) minus the same over uncovered right ends.
+    O(G^2) comparisons per ray, for the few hulls of a window.
+    """
+    groups = lo.shape[1]
+    nonempty = lo < hi
+    total = jnp.zeros(lo.shape[:1] + lo.shape[2:], lo.dtype)
+    for i in range(groups):
+        start_covered = jnp.zeros_like(nonempty[:, i])
+        end_covered = jnp.zeros_like(nonempty[:, i])
+        for j in range(groups):
+            if j == i:
+                continue
+            before = lo[:, j] < lo[:, i] if j > i else lo[:, j] <= lo[:, i]
+            after = hi[:, j] > hi[:, i] if j > i else hi[:, j] >= hi[:, i]
+            start_covered |= nonempty[:, j] & before & (lo[:, i] <= hi[:, j])
+            end_covered |= nonempty[:, j] & after & (lo[:, j] <= hi[:, i])
+        ok = nonempty[:, i]
+        total = total + jnp.where(ok & ~start_covered, rayleigh_tail(lo[:, i]), 0.0)
+        total = total - jnp.where(ok & ~end_covered, rayleigh_tail(hi[:, i]), 0.0)
+    return jnp.maximum(total, 0.0)
+
+
+def ray_sums(measure):
+    """(mean over all N directions, over the even-indexed N/2), each (Q,), from one reduction."""
     q, n = measure.shape
     sums = jnp.sum(measure.reshape(q, n // 2, 2), axis=1)  # (Q, 2): [even, odd] directions
     return (sums[:, 0] + sums[:, 1]) / n, sums[:, 0] / (n // 2)
 
 
-def branch_risk(ego, mean, chol, directions, safety_distance):
+def branch_risk(ego, mean, chol, directions, safety_distance, steps_per_decision=None):
     """Polar-quadrature near-collision probability over T steps for one branch path.
 
     Args: ego (T, 2), mean (T, 2), chol (T, 2, 2), directions (N, 2) unit vectors, N even
-    (``ray_directions``), safety_distance () in metres.
+    (``ray_directions``), safety_distance () in metres; steps_per_decision (static, optional):
+    start a new hull group at every multiple of c, as the risk tables do (their number for the
+    whole window is then this one).
     Returns (risk, err), () float32: the quadrature and its error estimate (module docstring).
     """
     b, bb = ray_geometry(chol, directions)
-    hull = sweep_window(empty_hull((1, directions.shape[0])), ego[None], mean, b, bb, agent_finite(mean, chol),
-                        jnp.asarray(safety_distance, jnp.float32) ** 2)
-    full, half = ray_sums(hull)
+    finite_agent = agent_finite(mean, chol)
+    safety_sq = jnp.asarray(safety_distance, jnp.float32) ** 2
+    steps = ego.shape[0]
+    c = steps if steps_per_decision is None else steps_per_decision
+    hulls = [window_hulls(ego[None, w], mean[w], (b[0][w], b[1][w]), bb[w], finite_agent[w], safety_sq)
+             for w in (slice(t, min(t + c, steps)) for t in range(0, steps, c))]
+    lo = jnp.concatenate([h[0] for h in hulls], axis=1)
+    hi = jnp.concatenate([h[1] for h in hulls], axis=1)
+    full, half = ray_sums(union_measure(lo, hi))
     return full[0], jnp.abs(full[0] - half[0]) + TRUNCATION_MASS

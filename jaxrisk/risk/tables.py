@@ -31,19 +31,19 @@ planner multiplies the entry by a zero probability of reaching it.
 
 Polar quadrature (``estimator="polar"``, ``draws`` holds N unit directions per branch,
 ``polar.agent_branch_directions``). Per branch, ego prefix q at depth d and direction, the ray's
-union of the near-collision intervals over control periods 0..(d+1)c-1 is kept in slots
-(``polar.insert_interval``; the slots of prefix q continue those of its parent q // A), and
-mu_d(q) is its Rayleigh measure averaged over directions (``polar``). Then exactly as above,
+near-collision intervals over control periods 0..(d+1)c-1 are reduced to hulls of HULL_STEPS
+consecutive periods within each decision step (prefix q keeps its parent q // A's hulls and adds
+its own step's), and mu_d(q) is the Rayleigh measure of their exact union averaged over the
+directions (``polar``). Then, exactly as above,
   alpha_s = mu_d(q) - mu_{d-1}(q // A),   beta_s = 1 - mu_{d-1}(q // A)      (mu_{-1} = 0),
-the set of first hits in step d being the difference of two nested sets on every ray. The same
-ratio is formed with the even-indexed half of the directions; ``step_risk_se`` then holds the
-error estimate
-  |R_N - R_{N/2}| + (sum_g p_s E_d + R sum_g p_s E_{d-1}) / D + (1 + R) tau sum_g p_s / D,
-with D = sum_g p_s beta_s, E_d the measure a ray's slots filled when it met more than SLOTS separate
-pieces (an over-estimate, accumulated exactly) and tau = exp(-R_MAX^2/2) the truncated mass: an
-estimate of the quadrature's error, not a standard error (there is no sampling). The skip test
-below uses z_max = R_MAX, which makes it exact for the quadrature too: a skipped block has no
-point of the disk |z| <= R_MAX within d_s of any ego path, so every ray's interval is empty.
+the first hits in step d being the difference of two nested sets on every ray. The same ratio
+is formed with the even-indexed half of the directions, and ``step_risk_se`` holds the error
+estimate (not a standard error: there is no sampling)
+  |R_N - R_{N/2}| + (1 + R) tau sum_g p_s / sum_g p_s beta_s,     tau = exp(-R_MAX^2/2),
+the half-rule difference plus the truncated mass. The skip test below uses z_max = R_MAX, which
+makes it exact for the quadrature too: a skipped block has no point of the disk |z| <= R_MAX
+within d_s of any ego path, so every ray's interval is empty and the skipped zeros are the
+quadrature's own.
 
 Exact chaining for the planner. With step_risk r_d and the survival-conditioned child probability
   P(g' | g, no collision before d+1) = prefix_surv_prob[d+1, g'] / sum_{children g'' of g} prefix_surv_prob[d+1, g'']
@@ -156,8 +156,6 @@ SKIP_BLOCK = 8
 """Branches per skip test: the tables loop over blocks of this many branches of one agent and
 skip a block that no draw can bring near the ego (``far_from_every_path``)."""
 
-POLAR_SKIP_BLOCK = int(__import__("os").environ.get("PSB", "8"))
-
 ROUNDING_MARGIN_M = 1e-3
 """Slack (m) on the skip test for float32 rounding of the distances it bounds (about 1e-5 m at
 the few hundred metres of a scenario)."""
@@ -201,16 +199,20 @@ def _branch_window_measures(ego_paths, mean, chol, directions, safety_sq, num_ac
     c = steps_per_decision
     (bx, by), bb = polar.ray_geometry(chol, directions)
     finite_agent = polar.agent_finite(mean, chol)
-    hull = polar.empty_hull((1, directions.shape[0]))
+    lo = hi = None
     out = []
     for d in range(horizon):
-        hull = jax.tree.map(lambda x: jnp.repeat(x, num_actions, axis=0), hull)
         window = slice(d * c, (d + 1) * c)
-        hull = polar.sweep_window(
-            hull, ego_paths[:: num_actions ** (horizon - 1 - d), window], mean[window], (bx[window], by[window]),
+        new_lo, new_hi = polar.window_hulls(
+            ego_paths[:: num_actions ** (horizon - 1 - d), window], mean[window], (bx[window], by[window]),
             bb[window], finite_agent[window], safety_sq,
         )
-        out.append(polar.ray_sums(hull))
+        if lo is None:
+            lo, hi = new_lo, new_hi
+        else:  # prefix q continues its parent q // A: the parent's hulls, then this step's
+            lo = jnp.concatenate([jnp.repeat(lo, num_actions, axis=0), new_lo], axis=1)
+            hi = jnp.concatenate([jnp.repeat(hi, num_actions, axis=0), new_hi], axis=1)
+        out.append(polar.ray_sums(polar.union_measure(lo, hi)))
     return tuple(out)
 
 
@@ -318,7 +320,7 @@ def risk_tables(
     # depth's hits, which otherwise XLA fuses into every consumer and recomputes once per deeper
     # depth; and the cond inside it really skips the sampling of a block that cannot come near
     # (padding and pruned branches included).
-    block = math.gcd(s, POLAR_SKIP_BLOCK if estimator == "polar" else SKIP_BLOCK)
+    block = math.gcd(s, SKIP_BLOCK)
     blocks = lambda x: x.reshape((n * s // block, block) + x.shape[2:])
     hits = jax.lax.map(block_hits, jax.tree.map(blocks, (mean, chol, draws, valid, z_max)))
     hits = jax.tree.map(lambda x: x.reshape((n, s) + x.shape[2:]), hits)
