@@ -24,6 +24,7 @@ from .test_risk import (
 )
 
 branch_risk_jit = jax.jit(polar.branch_risk, static_argnames="steps_per_decision")
+union_measure_jit = jax.jit(polar.union_measure)
 N_FINE = 256  # directions for accuracy tests
 N_TABLE = 64  # one direction count for all table tests: one compilation
 ANGULAR_TOL = 1e-2  # relative error of the N_FINE rule on single ellipses (measured <= 4.3e-3)
@@ -135,9 +136,10 @@ interval = st.tuples(st.floats(0.0, 6.0), st.floats(0.0, 6.0)).map(lambda p: (mi
                 min_size=1, max_size=7))
 def test_union_measure_matches_sort_and_merge(intervals):
     """The no-sort union (uncovered ends) against sorting and merging: ties, touching, empties."""
-    lo = jnp.asarray([[[a] for a, _ in intervals]], jnp.float32)  # (Q=1, G, N=1)
-    hi = jnp.asarray([[[b] for _, b in intervals]], jnp.float32)
-    got = float(polar.union_measure(lo, hi)[0, 0])
+    padded = intervals + [(np.inf, -np.inf)] * (7 - len(intervals))  # one shape: one compilation
+    lo = jnp.asarray([[[a] for a, _ in padded]], jnp.float32)  # (Q=1, G=7, N=1)
+    hi = jnp.asarray([[[b] for _, b in padded]], jnp.float32)
+    got = float(union_measure_jit(lo, hi)[0, 0])
     finite = [(float(np.float32(a)), float(np.float32(b))) for a, b in intervals if a < b]
     assert abs(got - sorted_union_measure(finite)) <= 1e-6
 
@@ -228,7 +230,7 @@ def test_polar_tables_match_exact_union_reference_and_chain():
     # Same chaining identity as for Monte Carlo: the tables reproduce the branch mixture.
     for j in range(N_AGENTS):
         for p in range(A**H):
-            mix = sum(float(pred.prob[j, b]) * float(polar.branch_risk(jnp.asarray(ego[p]), pred.mean[j, b, : H * C_STEPS],
+            mix = sum(float(pred.prob[j, b]) * float(branch_risk_jit(jnp.asarray(ego[p]), pred.mean[j, b, : H * C_STEPS],
                                                                       pred.chol[j, b, : H * C_STEPS], nodes[j, b], RADIUS,
                                                                       steps_per_decision=C_STEPS)[0])
                       for b in range(N_BRANCHES) if pred.valid[j, b])

@@ -53,7 +53,7 @@ R_MAX = 6.0
 """Radius (in standard deviations of z) beyond which the quadrature ignores mass."""
 TRUNCATION_MASS = math.exp(-R_MAX**2 / 2)
 DEFAULT_NUM_DIRECTIONS = 32
-HULL_STEPS = 4
+HULL_STEPS = 2
 """Consecutive steps whose intervals along a ray are replaced by their hull (module docstring);
 read when a kernel is traced."""
 

@@ -101,7 +101,8 @@ class RiskTable(NamedTuple):
       step_risk:        (n, P, H, C) float32, P(near collision with agent j during decision step
                         d | label prefix at depth d, no near collision with j before step d) for
                         ego sequence p (depends only on p's prefix of length d+1).
-      step_risk_se:     (n, P, H, C) float32, delta-method standard error of step_risk.
+      step_risk_se:     (n, P, H, C) float32, delta-method standard error of step_risk
+                        (``montecarlo``), or the quadrature's error estimate (``polar``).
       prefix_surv_prob: (n, P, H, C) float32, P(label prefix at depth d AND no near collision with
                         agent j before step d) for ego sequence p; equals prefix_prob at d = 0.
       bad_input:        (n,) bool, True where non-finite numbers or out-of-range labels reached
