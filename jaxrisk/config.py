@@ -142,7 +142,7 @@ class IntentConfig:
 class RiskConfig:
     estimator: str = "montecarlo"  # "montecarlo" (samples draws) or "polar" (directions; jaxrisk.risk.polar)
     samples: int = _f(512, 1, 1 << 20, doc="K, Monte Carlo draws per agent branch")
-    directions: int = _f(32, 2, 1 << 16, doc="N, polar-quadrature directions per agent branch (even)")
+    directions: int = _f(16, 2, 1 << 16, doc="N, polar-quadrature directions per agent branch (even)")
     seed: int = _f(0, 0, None)
 
     @property

@@ -29,8 +29,8 @@ def _write(tmp_path, text, old, new):
     ('fallback_action = "stop"', 'fallback_action = "fly"', "ego.fallback_action"),
     ("horizon_s = 4.8", "horizon_s = 1.0", "intent.horizon_s"),
     ('estimator = "montecarlo"', 'estimator = "quadrature"', "risk.estimator"),
-    ("directions = 32", "directions = 33", "risk.directions"),
-    ("directions = 32", "directions = 0", "risk.directions"),
+    ("directions = 16", "directions = 33", "risk.directions"),
+    ("directions = 16", "directions = 0", "risk.directions"),
 ])
 def test_bad_values_name_file_and_field(tmp_path, old, new, field):
     text = (CONFIGS / "left_turn.toml").read_text()

@@ -144,6 +144,23 @@ def test_same_seed_same_trials(left_turn_cfg, lt_model):
     np.testing.assert_array_equal(a.positions, b.positions)
 
 
+def test_polar_estimator_runs_the_loop_deterministically(left_turn_cfg, lt_model):
+    """``risk.estimator = "polar"`` reaches the closed loop's tables; same seed, same trials."""
+    import dataclasses
+
+    from jaxrisk.config import replace
+
+    cfg = replace(left_turn_cfg, risk=dataclasses.replace(left_turn_cfg.risk, estimator="polar", directions=16))
+    loop = ClosedLoop(cfg, lt_model, PlannerSpec("ours", 0.01), search_workers=0)
+    assert loop.draws.shape[2] == 16
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(loop.draws), axis=-1), 1.0, atol=1e-6)
+    a = loop.run(trial_keys(5, 0, 3))
+    b = loop.run(trial_keys(5, 0, 3))
+    np.testing.assert_array_equal(a.action, b.action)
+    np.testing.assert_array_equal(a.exec_risk, b.exec_risk)
+    assert np.all(np.isfinite(a.exec_risk[a.action >= 0]))
+
+
 def test_table_pieces_and_search_workers_change_no_number(left_turn_cfg, lt_model, monkeypatch):
     from jaxrisk.experiments import loop as loop_module
 

@@ -52,7 +52,7 @@ import jax.numpy as jnp
 R_MAX = 6.0
 """Radius (in standard deviations of z) beyond which the quadrature ignores mass."""
 TRUNCATION_MASS = math.exp(-R_MAX**2 / 2)
-DEFAULT_NUM_DIRECTIONS = 32
+DEFAULT_NUM_DIRECTIONS = 16
 HULL_STEPS = 2
 """Consecutive steps whose intervals along a ray are replaced by their hull (module docstring);
 read when a kernel is traced."""
