@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
-from .options import MismatchResponse, Reference, ScenarioKind, Scheme, SolverName, TrackFrame, TubeFrame, values
+from .options import MismatchResponse, Reference, RiskEstimator, ScenarioKind, Scheme, SolverName, TrackFrame, TubeFrame, values
 
 
 class ConfigError(ValueError):
@@ -162,8 +162,15 @@ class MismatchConfig:
 
 @dataclass(frozen=True)
 class RiskConfig:
-    samples: int = _f(512, 1, 1 << 20)
+    estimator: RiskEstimator = RiskEstimator.MONTECARLO  # polar: directions (jaxrisk.risk.polar)
+    samples: int = _f(512, 1, 1 << 20, doc="K, Monte Carlo draws per agent branch")
+    directions: int = _f(16, 2, 1 << 16, doc="N, polar-quadrature directions per agent branch (even)")
     seed: int = _f(0, 0, None)
+
+    @property
+    def resolution(self) -> int:
+        """Nodes per agent branch of the configured estimator (K draws or N directions)."""
+        return self.directions if self.estimator == "polar" else self.samples
 
 
 @dataclass(frozen=True)
@@ -370,6 +377,8 @@ def _validate(cfg: ScenarioConfig) -> None:
     i = cfg.intent
     _require(i.frame == "start" or cfg.kind == "lane_change",
              f"intent.frame = 'cruise' needs a straight road (kind lane_change or recorded), not {cfg.kind}")
+    _require(cfg.risk.directions % 2 == 0,
+             f"risk.directions = {cfg.risk.directions} must be even (the error estimate halves it)")
     h_steps = round(i.horizon_s / cfg.world.control_period_s)
     _require(h_steps >= cfg.planner.horizon * cfg.planner.decision_clocks,
              f"intent.horizon_s = {i.horizon_s} covers {h_steps} control periods, fewer than "

@@ -83,6 +83,14 @@ class Reference(Option):
     LONGEST = "longest"
 
 
+class RiskEstimator(Option):
+    """Near-collision risk estimators (:mod:`jaxrisk.risk.tables`): Monte Carlo draws, or the
+    polar quadrature of :mod:`jaxrisk.risk.polar`."""
+
+    MONTECARLO = "montecarlo"
+    POLAR = "polar"
+
+
 class SolverName(Option):
     """The CC-(PO)MDP solvers; :data:`jaxrisk.planner.registry.SOLVERS` maps each to its function."""
 

@@ -31,7 +31,7 @@ from ..intent.filter import IntentModel, uniform_log_prior
 from ..intent.perception import RecognizerSettings, perceive
 from ..planner.vehicle import make_planning_tables, problem_args
 from ..planner.workers import worker_pool
-from ..risk.montecarlo import agent_branch_draws
+from ..risk.tables import estimator_nodes
 from ..world.scenario import Scenario
 from .planners import PlannerSpec, SearchJob, SearchPlanner, solve_piece
 from .sharding import trial_mesh, trial_parallel
@@ -176,8 +176,8 @@ class ClosedLoop:
         self.fixed = jnp.bool_(belief is not None)
         self.target = jnp.full((self.M,), 1.0 / self.M) if belief is None else jnp.asarray(belief, jnp.float32)
         self.kernels = _compiled(cfg, trial_mesh(devices))
-        self.draws = agent_branch_draws(jax.random.PRNGKey(cfg.risk.seed), self.n, cfg.intent.max_branches,
-                                        cfg.risk.samples)
+        self.draws = estimator_nodes(cfg.risk.estimator, jax.random.PRNGKey(cfg.risk.seed), self.n,
+                                     cfg.intent.max_branches, cfg.risk.resolution)
         self._accel_rule = jax.jit(self._acceleration_rule)
         self.uniform_prior = uniform_log_prior(model.lib)
 
