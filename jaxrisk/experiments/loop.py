@@ -145,7 +145,7 @@ def _compiled(cfg: ScenarioConfig, mesh=None) -> Kernels:
         picked = jax.tree.map(lambda x: x[rows], (states, preds))
         return build_rows(picked, draws)
 
-    return Kernels(jax.jit(shard(perceive_all, replicated=(0, 3, 4))), jax.jit(tables),
+    return Kernels(jax.jit(shard(perceive_all, replicated=(0, 4, 5))), jax.jit(tables),
                    jax.jit(shard(jax.vmap(sc.step))), jax.jit(shard(jax.vmap(sc.reset))),
                    jax.jit(shard(jax.vmap(sc.positions))), jax.jit(shard(jax.vmap(sc.fallback_action))))
 
