@@ -114,13 +114,14 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
     probability, and every parameter a refined library carries (its temperature, and its
     switch probability when it learned one; :func:`jaxrisk.intent.filter.library_intent_model`).
     With ``mismatch.enabled`` (or ``calibrate``) the mismatch signal is calibrated on ``cfg``'s
-    nominal drivers (:func:`calibrate_mismatch`). Build it from the config the tubes were fitted
+    nominal drivers (:func:`calibrate_mismatch`; simulated worlds only). Build it from the config the tubes were fitted
     on: a closed loop on another world (the shifted-driver test) reuses this model, threshold
     included."""
     i = cfg.intent
     succ = list(i.successors) if successors is None else successors
     model = library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
-    if cfg.mismatch.enabled if calibrate is None else calibrate:
+    # A recorded config has no world to calibrate on: its recognizer reports no mismatch.
+    if (cfg.mismatch.enabled and cfg.simulated) if calibrate is None else calibrate:
         model = model._replace(mismatch=calibrate_mismatch(cfg, model))
     return model
 
