@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxrisk.experiments.backends import KILL_ENV, LocalBackend, RayBackend, RayMissing, make_backend
-from jaxrisk.experiments.loop import PlannerSpec
+from jaxrisk.experiments.planners import PlannerSpec
 from jaxrisk.experiments.sweep import run_sweep
 from jaxrisk.intent.from_config import fit_library, intent_model
 from jaxrisk.intent.tubes import save_library
@@ -23,6 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TRIALS, CHUNK, SEED = 6, 2, 3
 SPECS = [PlannerSpec("ours", 0.001), PlannerSpec("conservative", 0.001)]
 TIMINGS = ("wall_time_s", "versions", "backend")  # everything else in results.json must match
+
+pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
