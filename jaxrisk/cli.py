@@ -15,7 +15,7 @@ from . import argtypes
 from .config import ConfigError, load_config
 from .options import ClassWeight, CovSource, SolverName, TrackFrame, values
 
-BUILTIN_PLANNERS = ("ours", "ours_exact", "conservative", "risky", "acceleration_based")
+BUILTIN_PLANNERS = ("ours", "ours_exact", "oracle", "conservative", "risky", "acceleration_based")
 """The names of ``jaxrisk.experiments.planners.BUILTIN`` (a test keeps the two equal), here so
 that the parser needs no import of the experiments."""
 

@@ -101,12 +101,17 @@ class LaneChangeConfig:
     ego_start_lane: int = _f(0, 0, 5)
     agent_speed_mps: Range = _positive(Range(7.5, 10.0))
     agent_lanes: tuple[int, ...] = (1, 0, 1)
-    agent_start_x_m: tuple[Range, ...] = (Range(-14.0, -6.0), Range(18.0, 32.0), Range(30.0, 48.0))
-    lane_change_onset_s: Range = _nonneg(Range(0.4, 2.5))
-    lane_change_duration_s: Range = _positive(Range(3.0, 5.0))
+    agent_start_x_m: tuple[Range, ...] = (Range(-14.0, -6.0), Range(35.0, 60.0), Range(12.0, 30.0))
+    lane_change_onset_s: Range = _nonneg(Range(0.5, 6.0), "time a lane changer starts looking for a gap")
+    lane_change_latest_s: Range = _nonneg(Range(8.0, 14.0), "start time of a lane changer whose gap never appears")
+    accepted_gap_m: Range = _f(Range(1.0, 6.0), 0.0, doc="smallest bumper gap to the lag and lead vehicle a driver accepts")
+    accepted_ttc_s: Range = _positive(Range(1.5, 6.0), "smallest time to contact with a closing lag or lead vehicle accepted")
+    lane_change_duration_s: Range = _positive(Range(5.0, 10.0), "duration of the minimum-jerk lateral move")
     follow_time_headway_s: Range = _positive(Range(1.2, 2.0))
     follow_min_gap_m: float = _positive(4.0)
     ego_follow_time_headway_s: float = _positive(1.5)
+    ego_comfort_decel_mps2: float = _positive(2.0, "slow_down: comfortable braking toward the adjacent traffic's speed")
+    ego_slow_lookahead_m: float = _positive(60.0, "slow_down: adjacent-lane vehicles this far ahead set its target speed")
 
 
 @dataclass(frozen=True)
@@ -331,6 +336,13 @@ SIMULATOR_MANEUVERS = {"left_turn": ("forward", "slow_down"),
 """The maneuver names the simulator's driver models implement, per scenario kind."""
 
 
+EGO_ACTION_SETS = {"left_turn": (("stop", "turn"),),
+                   "lane_change": (("keep_lane", "slow_down", "change_left", "change_right"),
+                                   ("keep_lane", "change_left", "change_right"))}
+"""The ego action sets the world implements, per scenario kind: the lane change's default set
+yields with ``slow_down``; the paper's three actions stay selectable."""
+
+
 def _validate(cfg: ScenarioConfig) -> None:
     """Cross-field checks that single-field ranges cannot express."""
     if cfg.kind == ScenarioKind.RECORDED:
@@ -366,9 +378,9 @@ def _validate(cfg: ScenarioConfig) -> None:
         # Recorded data: any maneuver names; nothing is simulated or planned.
         return
     e = cfg.ego
-    ego_expected = {"left_turn": ("stop", "turn"),
-                    "lane_change": ("keep_lane", "change_left", "change_right")}[cfg.kind]
-    _require(e.actions == ego_expected, f"ego.actions = {list(e.actions)} must be {list(ego_expected)} for {cfg.kind}")
+    allowed = EGO_ACTION_SETS[cfg.kind]
+    _require(e.actions in allowed, f"ego.actions = {list(e.actions)} must be "
+             f"{' or '.join(str(list(a)) for a in allowed)} for {cfg.kind}")
     _require(len(e.action_costs) == len(e.actions),
              f"ego.action_costs has {len(e.action_costs)} entries for {len(e.actions)} actions")
     for i, c in enumerate(e.action_costs):

@@ -201,3 +201,14 @@ def test_plot_trial_writes_png_and_gif(sweep_dir, tmp_path):
                  "--out", str(png), "--gif", str(gif)]) == 0
     assert Image.open(png).size[0] > 500
     assert Image.open(gif).n_frames > 1
+
+
+def test_oracle_plans_on_each_agents_true_maneuver(left_turn_cfg, lt_model):
+    loop = ClosedLoop(left_turn_cfg, lt_model, PlannerSpec("oracle", 0.001))
+    log = loop.run(trial_keys(0, 0, 8))
+    live = log.action >= 0  # (B, T)
+    probs = log.maneuver_probs[live]  # (steps, n, M)
+    truth = np.repeat(log.agent_maneuver[:, None], log.action.shape[1], axis=1)[live]
+    np.testing.assert_allclose(probs.max(axis=-1), 1.0, atol=1e-6)
+    np.testing.assert_array_equal(probs.argmax(axis=-1), truth)
+    assert len(set(log.agent_maneuver[:, 0])) == 2  # both maneuvers occur in these trials

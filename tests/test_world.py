@@ -175,3 +175,146 @@ def test_brax_wrappers_run(left_turn_cfg):
         state = step(state, jnp.tile(jnp.array([0.0, 1.0]), (3, 1)))
     assert np.all(np.asarray(state.done) == 1.0)
     assert np.all(np.isfinite(np.asarray(state.obs)))
+
+
+# ---------------------------------------------------------------- lane change: gap acceptance
+def _lane_scene(cfg, agent_s, agent_v, ttc, gap=1.0, onset=0.0, latest=50.0):
+    """Ego in lane 0 at s = 0 and 14 m/s; one active agent (slot 3, left lane) at ``agent_s``
+    driving ``agent_v`` that wants to change right into the ego's lane; no noise."""
+    sc = Scenario(cfg)
+    state = sc.reset(jax.random.PRNGKey(0), maneuver=jnp.array([0, 0, drivers.CHANGE_RIGHT], jnp.int32))
+    w = cfg.world.lane_width_m
+    kin = state.kin._replace(s=state.kin.s.at[0].set(0.0).at[3].set(agent_s),
+                             v=state.kin.v.at[0].set(14.0).at[3].set(agent_v),
+                             d=state.kin.d.at[0].set(0.0).at[3].set(w))
+    style = state.style._replace(desired_speed=state.style.desired_speed.at[3].set(agent_v),
+                                 onset_s=state.style.onset_s.at[3].set(onset),
+                                 latest_s=state.style.latest_s.at[3].set(latest),
+                                 accepted_gap_m=state.style.accepted_gap_m.at[3].set(gap),
+                                 accepted_ttc_s=state.style.accepted_ttc_s.at[3].set(ttc),
+                                 noise_amp=jnp.zeros_like(state.style.noise_amp))
+    state = state.replace(kin=kin, style=style, mask=jnp.array([True, False, False, True]),
+                          lane_start=kin.d, lane_target=state.lane_target.at[3].set(0.0).at[0].set(0.0))
+    return sc, state
+
+
+def _start_time(sc, state, steps, action=0):
+    step = jax.jit(sc.step)
+    for _ in range(steps):
+        state = step(state, action)
+    return float(state.lc_start_s[3]), state
+
+
+def test_aggressive_driver_cuts_in_ahead_of_the_closing_ego(lane_change_cfg):
+    # Bumper gap 20 - 4.5 = 15.5 m, closing at 5 m/s: time to contact 3.1 s.
+    sc, state = _lane_scene(lane_change_cfg, agent_s=20.0, agent_v=9.0, ttc=2.0)
+    start, _ = _start_time(sc, state, 2)
+    assert start == pytest.approx(0.0)  # accepted at the first decision, ahead of the ego
+
+
+def test_cautious_driver_waits_until_the_ego_has_passed(lane_change_cfg):
+    sc, state = _lane_scene(lane_change_cfg, agent_s=20.0, agent_v=9.0, ttc=5.0, gap=3.0)
+    start, end = _start_time(sc, state, 60)
+    # Hand-solved: the ego (14 m/s) gains 5 m/s on the agent (9 m/s); the agent accepts once
+    # the ego, now ahead and pulling away (not closing), leaves a bumper gap of 3 m:
+    # s_ego - s_agent - 4.5 >= 3 <=> 5 t >= 20 + 7.5 <=> t >= 5.5 s, decided at the next period.
+    assert 5.4 <= start <= 5.8
+    ds_at_start = 14.0 * start - (20.0 + 9.0 * start)
+    assert ds_at_start - lane_change_cfg.world.vehicle_length_m >= 3.0 - 5.0 * 0.2
+    assert not bool(end.collided)
+
+
+def test_driver_whose_gap_never_comes_goes_at_its_latest_time(lane_change_cfg):
+    sc, state = _lane_scene(lane_change_cfg, agent_s=20.0, agent_v=9.0, ttc=50.0, gap=500.0, latest=1.0)
+    start, _ = _start_time(sc, state, 8)
+    assert start == pytest.approx(1.0, abs=1e-5)
+
+
+def test_no_move_before_onset(lane_change_cfg):
+    sc, state = _lane_scene(lane_change_cfg, agent_s=60.0, agent_v=9.0, ttc=1.0, onset=1.4)
+    start, _ = _start_time(sc, state, 10)
+    assert start == pytest.approx(1.4, abs=1e-5)
+
+
+def _gap_accepted_reference(s, v, d, mask, target, acc_gap, acc_ttc, lane_w, length):
+    out = []
+    for i in range(len(s)):
+        ok = True
+        for j in range(len(s)):
+            if j == i or not mask[j] or abs(d[j] - target[i]) >= 0.5 * lane_w:
+                continue
+            gap = abs(s[j] - s[i]) - length
+            closing = v[j] - v[i] if s[j] <= s[i] else v[i] - v[j]
+            ok &= gap >= acc_gap[i] and (closing <= 0 or gap >= acc_ttc[i] * closing)
+        out.append(ok)
+    return np.array(out)
+
+
+def test_gap_accepted_matches_brute_force():
+    rng = np.random.default_rng(0)
+    fields = {f: np.zeros(5, np.float32) for f in drivers.DriverStyle._fields}
+    for _ in range(30):
+        s = rng.uniform(-30, 30, 5).astype(np.float32)
+        v = rng.uniform(5, 15, 5).astype(np.float32)
+        d = rng.choice([0.0, 1.0, 3.5, 4.2], 5).astype(np.float32)
+        target = rng.choice([0.0, 3.5], 5).astype(np.float32)
+        mask = rng.uniform(size=5) < 0.8
+        fields.update(accepted_gap_m=rng.uniform(0, 6, 5).astype(np.float32),
+                      accepted_ttc_s=rng.uniform(1, 6, 5).astype(np.float32))
+        style = drivers.DriverStyle(**{k: jnp.asarray(x) for k, x in fields.items()})
+        got = drivers.gap_accepted(jnp.asarray(s), jnp.asarray(v), jnp.asarray(d), jnp.asarray(mask),
+                                   jnp.asarray(target), style, 3.5, 4.5)
+        want = _gap_accepted_reference(s, v, d, mask, target, fields["accepted_gap_m"], fields["accepted_ttc_s"],
+                                       3.5, 4.5)
+        np.testing.assert_array_equal(np.asarray(got), want)
+
+
+# ---------------------------------------------------------------- lane change: the ego's actions
+def test_slow_down_brakes_comfortably_to_the_adjacent_speed(lane_change_cfg):
+    g = lane_change_cfg.lane_change
+    sc, state = _lane_scene(lane_change_cfg, agent_s=30.0, agent_v=9.0, ttc=50.0, gap=500.0)
+    slow = sc.actions.index("slow_down")
+    step = jax.jit(sc.step)
+    v = 14.0
+    dt = lane_change_cfg.world.control_period_s
+    for _ in range(25):  # the agent stays beside or ahead, within the look-ahead, throughout
+        state = step(state, slow)
+        # Hand integration: accel = clip(v_adjacent - v, -comfort, 0), held over the period.
+        v = v + float(np.clip(9.0 - v, -g.ego_comfort_decel_mps2, 0.0)) * dt
+        np.testing.assert_allclose(float(state.kin.v[0]), v, atol=1e-4)
+    assert 9.0 <= float(state.kin.v[0]) < 9.2
+    assert float(state.kin.d[0]) == pytest.approx(0.0, abs=1e-5)  # slow_down keeps the lane
+
+
+def test_slow_down_without_adjacent_traffic_sheds_2_mps_and_keep_lane_cruises(lane_change_cfg):
+    g = lane_change_cfg.lane_change
+    sc, state = _lane_scene(lane_change_cfg, agent_s=200.0, agent_v=9.0, ttc=50.0, gap=500.0)
+    slowed = sc.step(state, sc.actions.index("slow_down"))
+    dt = lane_change_cfg.world.control_period_s
+    np.testing.assert_allclose(float(slowed.kin.v[0]), 14.0 - g.ego_comfort_decel_mps2 * dt, atol=1e-5)
+    cruised = sc.step(state, sc.actions.index("keep_lane"))
+    np.testing.assert_allclose(float(cruised.kin.v[0]), 14.0, atol=1e-3)
+
+
+def test_keep_lane_ignores_a_cut_in_until_it_is_inside_the_lane(lane_change_cfg):
+    sc = Scenario(lane_change_cfg)
+    w = lane_change_cfg.world.lane_width_m
+    kin = Kinematics(s=jnp.array([0.0, 0.0, 0.0, 15.0]), v=jnp.array([14.0, 0.0, 0.0, 9.0]),
+                     d=jnp.array([0.0, 0.0, 0.0, 0.55 * w]), vd=jnp.zeros(4))
+    mask = jnp.array([True, False, False, True])
+    gap, _ = sc.ego_leader(kin, 0.0, mask)
+    assert float(gap) >= 1e3  # still mostly in its own lane: not followed
+    gap, v_lead = sc.ego_leader(kin._replace(d=kin.d.at[3].set(0.45 * w)), 0.0, mask)
+    np.testing.assert_allclose([float(gap), float(v_lead)], [15.0 - lane_change_cfg.world.vehicle_length_m, 9.0])
+
+
+def test_three_action_config_still_runs(lane_change_cfg):
+    from jaxrisk.config import replace
+    import dataclasses
+    cfg = replace(lane_change_cfg, ego=dataclasses.replace(lane_change_cfg.ego, actions=(
+        "keep_lane", "change_left", "change_right"), action_costs=(1.0, 1.2, 1.2), fallback_action="keep_lane"))
+    sc = Scenario(cfg)
+    assert sc.a_slow == -1 and sc.a_left == 1 and sc.a_right == 2
+    state = sc.reset(jax.random.PRNGKey(3))
+    moved = sc.step(state, 1)
+    assert float(moved.lane_target[0]) == pytest.approx(cfg.world.lane_width_m)

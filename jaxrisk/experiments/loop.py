@@ -33,7 +33,7 @@ from ..planner.vehicle import make_planning_tables, problem_args
 from ..planner.workers import worker_pool
 from ..risk.tables import estimator_nodes
 from ..world.scenario import Scenario
-from .planners import PlannerSpec, SearchJob, SearchPlanner, solve_piece
+from .planners import TRUE_MANEUVERS, PlannerSpec, SearchJob, SearchPlanner, solve_piece
 from .sharding import trial_mesh, trial_parallel
 
 OUTCOMES = ("success", "near_collision", "timeout")
@@ -131,9 +131,13 @@ def _compiled(cfg: ScenarioConfig, mesh=None) -> Kernels:
     settings = RecognizerSettings.from_config(cfg)
     shard = trial_parallel(mesh)
 
-    def perceive_all(model, states, log_prior, hold, fixed, target):
-        agent = lambda p, w, k: perceive(model, settings, p, w, fixed, target, k)
-        return jax.vmap(jax.vmap(agent))(log_prior, states.history[:, 1:], hold)
+    def perceive_all(model, states, log_prior, hold, fixed, target, oracle):
+        """``oracle``: the maneuver marginal is each agent's true maneuver instead of ``target``."""
+        num_m = target.shape[0]
+        truth = jax.nn.one_hot(jnp.maximum(states.maneuver[:, 1:], 0), num_m)
+        targets = jnp.where(oracle, truth, jnp.broadcast_to(target, truth.shape))
+        agent = lambda p, w, k, tg: perceive(model, settings, p, w, fixed, tg, k)
+        return jax.vmap(jax.vmap(agent))(log_prior, states.history[:, 1:], hold, targets)
 
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
     # The rows are gathered before the split, so each device builds the tables of its share of
@@ -145,7 +149,7 @@ def _compiled(cfg: ScenarioConfig, mesh=None) -> Kernels:
         picked = jax.tree.map(lambda x: x[rows], (states, preds))
         return build_rows(picked, draws)
 
-    return Kernels(jax.jit(shard(perceive_all, replicated=(0, 4, 5))), jax.jit(tables),
+    return Kernels(jax.jit(shard(perceive_all, replicated=(0, 4, 5, 6))), jax.jit(tables),
                    jax.jit(shard(jax.vmap(sc.step))), jax.jit(shard(jax.vmap(sc.reset))),
                    jax.jit(shard(jax.vmap(sc.positions))), jax.jit(shard(jax.vmap(sc.fallback_action))))
 
@@ -170,6 +174,9 @@ class ClosedLoop:
             raise ValueError("acceleration_based is defined for the left turn only")
         self.planner = spec.planner()
         belief = None if self.planner is None else self.planner.belief(cfg.kind, sc.maneuvers)
+        self.oracle = jnp.bool_(isinstance(belief, str) and belief == TRUE_MANEUVERS)
+        if self.oracle:
+            belief = [1.0 / self.M] * self.M  # replaced per agent in the kernel
         if belief is not None and (len(belief) != self.M or abs(sum(belief) - 1.0) > 1e-6 or min(belief) < 0):
             raise ValueError(f"planner {spec.name!r}: belief {list(belief)} is not a distribution over "
                              f"{self.M} maneuvers")
@@ -225,7 +232,7 @@ class ClosedLoop:
                     break
                 live_idx = np.flatnonzero(live)
                 t0 = time.perf_counter()
-                seen = self.kernels.perceive(self.model, states, log_prior, hold, self.fixed, self.target)
+                seen = self.kernels.perceive(self.model, states, log_prior, hold, self.fixed, self.target, self.oracle)
                 log_prior, preds, probs, hold = seen.log_post, seen.prediction, seen.maneuver_probs, seen.hold
                 actions = np.array(self.kernels.fallback(states), np.int32)
                 pieces = []

@@ -8,6 +8,9 @@ Built-in (names of the paper's Table 1):
   fixed at uniform; the clock within each maneuver is still estimated from the window.
 - ``risky``: the same with the distribution fixed at the most favourable maneuver (left
   turn: ``slow_down``; lane change: ``keep_lane``).
+- ``oracle``: the same given each agent's true maneuver (its drawn maneuver with probability
+  1; the clock is still estimated from the window): the upper bound of any intent recognizer
+  in this world.
 - ``acceleration_based`` (left turn): no planner; turn once the agent's measured
   acceleration falls below ``experiment.acceleration_threshold_mps2`` or once it has passed
   the conflict point, and keep turning after that.
@@ -33,7 +36,9 @@ import jax
 from ..planner.registry import solve
 from ..planner.vehicle import PlanningTables, VehicleProblem
 
-BUILTIN = ("ours", "ours_exact", "conservative", "risky", "acceleration_based")
+BUILTIN = ("ours", "ours_exact", "oracle", "conservative", "risky", "acceleration_based")
+TRUE_MANEUVERS = "true_maneuvers"
+"""What :meth:`Planner.belief` returns to plan on every agent's true maneuver (``oracle``)."""
 FAVOURABLE = {"left_turn": "slow_down", "lane_change": "keep_lane"}
 
 
@@ -67,8 +72,8 @@ class Planner(Protocol):
 
     ``name`` names its rows in ``results.json`` (with the risk bound: ``name_delta0.001``).
     ``belief(kind, maneuvers)`` returns the maneuver distribution (M,) that replaces the
-    recognized one before prediction (clocks are still estimated), or None to plan on the
-    recognizer's belief. ``plan(tables, count, job)`` chooses for rows ``0..count-1`` of a
+    recognized one before prediction (clocks are still estimated), :data:`TRUE_MANEUVERS` to
+    replace it by each agent's true maneuver, or None to plan on the recognizer's belief. ``plan(tables, count, job)`` chooses for rows ``0..count-1`` of a
     piece of host-side ``PlanningTables`` (numpy, leading axis the piece's trials; rows past
     ``count`` are padding) and returns ``count`` :class:`PlanOutcome`. It runs in the loop's
     process.
@@ -76,7 +81,7 @@ class Planner(Protocol):
 
     name: str
 
-    def belief(self, kind: str, maneuvers: Sequence[str]) -> Sequence[float] | None: ...
+    def belief(self, kind: str, maneuvers: Sequence[str]) -> Sequence[float] | str | None: ...
 
     def plan(self, tables: PlanningTables, count: int, job: SearchJob) -> list[PlanOutcome]: ...
 
@@ -96,13 +101,15 @@ def solve_piece(tables: PlanningTables, count: int, job: SearchJob) -> list[Plan
 @dataclass(frozen=True)
 class SearchPlanner:
     """A built-in row: RAO* (or the exact solver) on the risk tables, with the agents'
-    maneuver distribution recognized (``ours``), uniform (``conservative``) or fixed at the
-    most favourable maneuver (``risky``)."""
+    maneuver distribution recognized (``ours``), true (``oracle``), uniform (``conservative``)
+    or fixed at the most favourable maneuver (``risky``)."""
 
     name: str
 
-    def belief(self, kind: str, maneuvers: Sequence[str]) -> Sequence[float] | None:
+    def belief(self, kind: str, maneuvers: Sequence[str]) -> Sequence[float] | str | None:
         m = len(maneuvers)
+        if self.name == "oracle":
+            return TRUE_MANEUVERS
         if self.name == "conservative":
             return [1.0 / m] * m
         if self.name == "risky":

@@ -87,7 +87,7 @@ def _rollout_fn(sc: Scenario, maneuver: int, slot: int, steps: int):
             return st, (sc.positions(st)[1 + slot], st.kin.s[1 + slot])
 
         state0 = state
-        _, (pos, s) = jax.lax.scan(body, state, None, length=steps - 1)
+        final, (pos, s) = jax.lax.scan(body, state, None, length=steps - 1)
         start = sc.positions(state0)[1 + slot]
         pos = jnp.concatenate([start[None], pos])
         s = jnp.concatenate([state0.kin.s[1 + slot][None], s])
@@ -98,7 +98,9 @@ def _rollout_fn(sc: Scenario, maneuver: int, slot: int, steps: int):
             start_dist = state0.route[1 + slot, 1]
             end = jnp.argmax(s >= start_dist + g.stop_line_m)
         else:
-            end = jnp.round((style.onset_s + style.lc_duration_s + 1.0) / sc.dt).astype(jnp.int32)
+            # The move starts when the driver's gap acceptance fires (latest_s at the latest).
+            start = jnp.minimum(final.lc_start_s[1 + slot], style.latest_s)
+            end = jnp.round((start + style.lc_duration_s + 1.0) / sc.dt).astype(jnp.int32)
         length = jnp.clip(end + 1, 2, sc.max_steps)
         return state0.history[1 + slot], pos, length
 

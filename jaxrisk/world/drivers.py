@@ -1,7 +1,8 @@
 """Stochastic human-like driver models: per-driver style parameters and per-maneuver controls.
 
-Agents follow their own maneuver and do not react to the ego (as in the paper's model);
-agents sharing a lane keep a safe gap with the Intelligent Driver Model. Style parameters
+Agents choose their maneuver without regard to the ego (as in the paper's model), but a lane
+changer times its move by gap acceptance in the target lane, the ego included, and every agent
+keeps a safe gap to the vehicle ahead with the Intelligent Driver Model. Style parameters
 are drawn once per driver, so demonstrations of one maneuver differ in timing and shape,
 and every maneuver starts by cruising, so maneuvers are hard to tell apart at first.
 """
@@ -22,8 +23,8 @@ class DriverStyle(NamedTuple):
     """Per-driver style, all fields (V,) float32 (index 0, the ego, is unused).
 
     desired_speed: cruise speed (m/s).
-    onset_s: left turn slow_down: latest time braking starts; lane change: time the lateral
-      move starts.
+    onset_s: left turn slow_down: latest time braking starts; lane change: time the driver
+      starts looking for a gap in the target lane (its lateral move starts once it accepts one).
     brake_decel: slow_down: braking starts once stopping needs this deceleration (m/s^2).
     stop_s: slow_down: arc length of the stop point (m).
     dwell_s: slow_down: time the driver yields at the stop point before driving on (s).
@@ -31,6 +32,10 @@ class DriverStyle(NamedTuple):
     headway_s: car-following time headway (s).
     hesitate: 1.0 if a forward driver brakes briefly mid-way, else 0.0.
     hes_start_s, hes_duration_s, hes_decel: that brief braking.
+    latest_s: lane change: the lateral move starts at this time if no gap was accepted before.
+    accepted_gap_m: lane change: smallest bumper gap to a vehicle in the target lane accepted (m).
+    accepted_ttc_s: lane change: smallest time to contact with a closing vehicle in the target
+      lane accepted (s).
     noise_amp: (V, 2, K) amplitudes of the smooth actuation noise (accel, lateral speed).
     noise_rot: (V, 2, K, 2) (cos, sin) of each component's phase advance per control period.
     """
@@ -46,6 +51,9 @@ class DriverStyle(NamedTuple):
     hes_start_s: jax.Array
     hes_duration_s: jax.Array
     hes_decel: jax.Array
+    latest_s: jax.Array
+    accepted_gap_m: jax.Array
+    accepted_ttc_s: jax.Array
     noise_amp: jax.Array
     noise_rot: jax.Array
 
@@ -120,14 +128,48 @@ def left_turn_agent_accel(t, s, v, stopped_s, maneuver, style: DriverStyle, max_
     return jnp.where(is_forward, forward, slow), waiting & ~is_forward
 
 
-def lane_lateral_command(t, d, lane_start, lane_target, style: DriverStyle, maneuver):
+def gap_accepted(s, v, d, mask, lane_target, style: DriverStyle, lane_width, vehicle_length):
+    """(V,) bool: vehicle i accepts the gap in the lane it would enter (centre ``lane_target[i]``).
+
+    Every other active vehicle j whose centre is in that lane (within half a lane width) must
+    leave a bumper gap of at least ``accepted_gap_m[i]`` and, when closing (j behind and faster,
+    or ahead and slower), a time to contact of at least ``accepted_ttc_s[i]``: the lead and lag
+    gap acceptance of microscopic lane-change models (e.g. Ahmed et al. 1996, MITSIM), with the
+    critical gap drawn per driver so that aggressive drivers cut in ahead of a closing car.
+    All vehicles share one road axis (s); a vehicle beside i (|s_j - s_i| < length) leaves a
+    negative gap and is never accepted.
+    """
+    ds = s[None, :] - s[:, None]  # (i, j) > 0: j ahead of i
+    behind = ds <= 0
+    gap = jnp.abs(ds) - vehicle_length
+    closing = jnp.where(behind, v[None, :] - v[:, None], v[:, None] - v[None, :])
+    ok = (gap >= style.accepted_gap_m[:, None]) & (
+        (closing <= 0) | (gap >= style.accepted_ttc_s[:, None] * closing))
+    idx = jnp.arange(s.shape[0])
+    relevant = (jnp.abs(d[None, :] - lane_target[:, None]) < 0.5 * lane_width) & mask[None, :] & (
+        idx[None, :] != idx[:, None])
+    return jnp.all(~relevant | ok, axis=1)
+
+
+def lane_change_start(t, lc_start_s, accepted, style: DriverStyle, not_started=1e9):
+    """(V,) start time of each driver's lateral move after this control period's decision: the
+    first t at which (t >= onset_s and the gap is accepted) or t >= latest_s; ``not_started``
+    until then. Every driver decides (a keep_lane driver's move has zero width), so the
+    demonstrations of every maneuver share one timing distribution."""
+    start_now = ((t >= style.onset_s) & accepted) | (t >= style.latest_s)
+    return jnp.where(lc_start_s < not_started, lc_start_s, jnp.where(start_now, t, not_started))
+
+
+def lane_lateral_command(t, d, lane_start, lane_target, style: DriverStyle, maneuver, lc_start_s):
     """Lateral speed command: minimum-jerk lane change from ``lane_start`` to ``lane_target``
-    starting at ``style.onset_s`` (keep_lane: hold ``lane_start``), with feedback on ``d``."""
+    starting at ``lc_start_s`` (keep_lane: hold ``lane_start``), with feedback on ``d``. The
+    profile starts slowly (a tenth of the lane after a quarter of the move), so a lane change is
+    visible well before the vehicle crosses the line (half way)."""
     duration = style.lc_duration_s
-    p, dp = min_jerk((t - style.onset_s) / duration)
+    p, dp = min_jerk((t - lc_start_s) / duration)
     changing = maneuver != KEEP_LANE
     delta = jnp.where(changing, lane_target - lane_start, 0.0)
-    started = t >= style.onset_s
+    started = t >= lc_start_s
     d_ref = lane_start + delta * p
     vd_ref = jnp.where(started, delta * dp / duration, 0.0)
     return vd_ref + 2.0 * (d_ref - d)

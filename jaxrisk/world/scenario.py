@@ -26,6 +26,7 @@ from .dynamics import Kinematics, Limits, idm_accel, step_kinematics
 from .geometry import make_route, position
 
 FAR = 1e4  # gap to an absent leader (m)
+NOT_STARTED = 1e9  # lc_start_s of a lateral move not yet begun (s)
 
 
 @struct.dataclass
@@ -39,6 +40,8 @@ class WorldState:
     maneuver: (V,) int32 agent maneuver index (ego: -1). style: DriverStyle, (V, ...) fields.
     noise_phase: (V, 2, K, 2) (cos, sin) phases of the actuation-noise sinusoids.
     stopped_s: (V,) time each agent has spent yielding at its stop point (s).
+    lc_start_s: (V,) time each agent's lateral move started (s; NOT_STARTED before its
+      gap acceptance fires; the ego's entry is unused).
     mask: (V,) bool, active vehicles (ego always).
     history: (V, W, 2) last W positions, newest last (before the first step: the positions
       the vehicles would have had at constant velocity).
@@ -57,6 +60,7 @@ class WorldState:
     style: DriverStyle
     noise_phase: jax.Array
     stopped_s: jax.Array
+    lc_start_s: jax.Array
     mask: jax.Array
     history: jax.Array
     collided: jax.Array
@@ -67,8 +71,13 @@ class WorldState:
     min_distance: jax.Array
 
 
-DYNAMIC_FIELDS = ("t", "step", "kin", "lane_start", "lane_target", "noise_phase", "stopped_s", "history", "collided",
+DYNAMIC_FIELDS = ("t", "step", "kin", "lane_start", "lane_target", "noise_phase", "stopped_s", "lc_start_s", "history", "collided",
                   "reached_goal", "timed_out", "done", "completion_time", "min_distance")
+
+
+AGENT_FOLLOW_HALF = 0.6
+"""Agents follow a vehicle whose centre is within this many lane widths of their lane(s):
+attentive human drivers brake for a car that has begun to enter their lane."""
 
 
 class Scenario:
@@ -89,6 +98,8 @@ class Scenario:
         self.window = cfg.intent.window
         self.maneuvers = cfg.agents.maneuvers
         self.actions = cfg.ego.actions
+        index = lambda name: self.actions.index(name) if name in self.actions else -1
+        self.a_slow, self.a_left, self.a_right = index("slow_down"), index("change_left"), index("change_right")
         self.max_steps = int(round(w.time_limit_s / self.dt))
         self.lane_width = w.lane_width_m
         if self.kind == "left_turn":
@@ -118,12 +129,17 @@ class Scenario:
             onset = uniform(k[1], g.brake_onset_s, (n,))
             lc_duration = jnp.ones((n,))
             headway = jnp.ones((n,))
+            latest = acc_gap = acc_ttc = jnp.zeros((n,))
         else:
             g = self.cfg.lane_change
             speed = uniform(k[0], g.agent_speed_mps, (n,))
             onset = uniform(k[1], g.lane_change_onset_s, (n,))
             lc_duration = uniform(k[2], g.lane_change_duration_s, (n,))
             headway = uniform(k[3], g.follow_time_headway_s, (n,))
+            k_gap = jax.random.split(k[11], 3)
+            latest = uniform(k_gap[0], g.lane_change_latest_s, (n,))
+            acc_gap = uniform(k_gap[1], g.accepted_gap_m, (n,))
+            acc_ttc = uniform(k_gap[2], g.accepted_ttc_s, (n,))
         zeros = jnp.zeros((n,))
         amp, rot, phase = drivers.sample_noise(k[9], n, self.cfg.agents.accel_noise_std_mps2,
                                                       self.cfg.agents.lateral_noise_std_mps, self.dt)
@@ -138,7 +154,7 @@ class Scenario:
         return phase, DriverStyle(desired_speed=speed, onset_s=onset, brake_decel=brake, stop_s=zeros, dwell_s=dwell,
                            lc_duration_s=lc_duration, headway_s=headway, hesitate=hesitate,
                            hes_start_s=hes[0], hes_duration_s=hes[1], hes_decel=hes[2],
-                           noise_amp=amp, noise_rot=rot)
+                           latest_s=latest, accepted_gap_m=acc_gap, accepted_ttc_s=acc_ttc, noise_amp=amp, noise_rot=rot)
 
     def reset(self, key, maneuver=None) -> WorldState:
         """A new trial. ``maneuver`` (n,) int32 forces the agents' maneuvers (demonstrations)."""
@@ -187,7 +203,7 @@ class Scenario:
             t=jnp.float32(0.0), step=jnp.int32(0), kin=kin,
             route=jnp.concatenate([self.ego_route[None], routes]),
             lane_start=kin.d, lane_target=pad1(target, ego_d), maneuver=pad1(man, -1), style=style,
-            noise_phase=phase, stopped_s=jnp.zeros((1 + n,)),
+            noise_phase=phase, stopped_s=jnp.zeros((1 + n,)), lc_start_s=jnp.full((1 + n,), NOT_STARTED),
             mask=pad1(mask_agents, True), history=jnp.zeros((1 + n, self.window, 2)),
             collided=jnp.bool_(False), reached_goal=jnp.bool_(False), timed_out=jnp.bool_(False),
             done=jnp.bool_(False), completion_time=jnp.float32(-1.0), min_distance=jnp.float32(FAR))
@@ -209,10 +225,10 @@ class Scenario:
         return jnp.where(state.mask[1:], dist, FAR)
 
     # ---------------------------------------------------------------- controls
-    def _leader(self, i, kin, lane_a, lane_b, mask):
-        """Gap (bumper to bumper) and speed of the nearest vehicle ahead of i overlapping
-        lateral offsets lane_a or lane_b. All vehicles here share one straight road axis."""
-        half = 0.6 * self.lane_width
+    def _leader(self, i, kin, lane_a, lane_b, mask, half):
+        """Gap (bumper to bumper) and speed of the nearest vehicle ahead of i whose centre lies
+        within ``half`` of lateral offsets lane_a or lane_b. All vehicles here share one
+        straight road axis."""
         ahead = kin.s - kin.s[i]
         overlap = (jnp.abs(kin.d - lane_a) < half) | (jnp.abs(kin.d - lane_b) < half)
         idx = jnp.arange(self.num_vehicles)
@@ -237,18 +253,52 @@ class Scenario:
             # Agents choose their maneuvers without regard to the ego (the paper's model), but
             # their car following brakes for whatever is ahead, the ego included: a human
             # driver does not rear-end the car in front whatever their intention.
+            # An agent follows in its own lane, and in the target lane too once its move began.
+            started = state.t >= state.lc_start_s
+            lane_b = jnp.where(started, state.lane_target, state.lane_start)
+
             def follow(i):
-                gap, v_lead = self._leader(i, kin, state.lane_start[i], state.lane_target[i], state.mask)
+                gap, v_lead = self._leader(i, kin, state.lane_start[i], lane_b[i], state.mask,
+                                           AGENT_FOLLOW_HALF * self.lane_width)
                 return idm_accel(kin.v[i], gap, v_lead, style.desired_speed[i], style.headway_s[i],
                                  g.follow_min_gap_m, self.limits.max_accel)
 
             accel = jax.vmap(follow)(jnp.arange(self.num_vehicles))
             lat = drivers.lane_lateral_command(state.t, kin.d, state.lane_start, state.lane_target, style,
-                                               state.maneuver)
+                                               state.maneuver, state.lc_start_s)
         return accel, lat, jnp.zeros_like(kin.s, bool)
 
-    def ego_controls(self, kin: Kinematics, lane_target, ego_action, leader_gap, leader_v):
-        """Ego (accel, lateral speed) for a discrete action. All scalars."""
+    def lane_change_starts(self, state: WorldState):
+        """(V,) ``lc_start_s`` after this control period's gap-acceptance decisions."""
+        if self.kind == "left_turn":
+            return state.lc_start_s
+        accepted = drivers.gap_accepted(state.kin.s, state.kin.v, state.kin.d, state.mask, state.lane_target,
+                                        state.style, self.lane_width, self.cfg.world.vehicle_length_m)
+        return drivers.lane_change_start(state.t, state.lc_start_s, accepted, state.style, NOT_STARTED)
+
+    def ego_leader(self, kin: Kinematics, lane_target, mask):
+        """(gap, speed) of the vehicle the ego's car following reacts to: the nearest one ahead
+        already inside the ego's lane or its target lane (centre within half a lane width), a
+        last-resort safety layer that does not anticipate a cut-in."""
+        return self._leader(0, kin, kin.d[0], lane_target, mask, 0.5 * self.lane_width)
+
+    def slow_down_speed(self, kin: Kinematics, mask):
+        """() target speed of ``slow_down``: the slowest active vehicle in an adjacent lane from
+        beside the ego to ``ego_slow_lookahead_m`` ahead (the traffic a cut-in would come from),
+        else 2 m/s below the ego's speed."""
+        g = self.cfg.lane_change
+        lateral = jnp.abs(kin.d - kin.d[0])
+        ahead = kin.s - kin.s[0]
+        near = (mask & (jnp.arange(self.num_vehicles) > 0) & (lateral > 0.5 * self.lane_width)
+                & (lateral < 1.5 * self.lane_width) & (ahead > -self.cfg.world.vehicle_length_m)
+                & (ahead < g.ego_slow_lookahead_m))
+        return jnp.where(jnp.any(near), jnp.min(jnp.where(near, kin.v, FAR)), jnp.maximum(kin.v[0] - 2.0, 0.0))
+
+    def ego_controls(self, kin: Kinematics, lane_target, ego_action, leader_gap, leader_v, slow_speed=0.0):
+        """Ego (accel, lateral speed) for a discrete action. All scalars. Lane change: every
+        action cruises at ``ego_speed_mps`` with car following (``ego_leader``); ``slow_down``
+        also brakes at most ``ego_comfort_decel_mps2`` toward ``slow_speed`` (and never speeds
+        up)."""
         if self.kind == "left_turn":
             g = self.cfg.left_turn
             turn = jnp.clip(2.0 * (g.ego_turn_speed_mps - kin.v[0]), -self.limits.max_decel, g.ego_accel_mps2)
@@ -257,6 +307,8 @@ class Scenario:
         g = self.cfg.lane_change
         accel = idm_accel(kin.v[0], leader_gap, leader_v, g.ego_speed_mps, g.ego_follow_time_headway_s,
                           g.follow_min_gap_m, self.limits.max_accel)
+        yielding = jnp.clip(slow_speed - kin.v[0], -g.ego_comfort_decel_mps2, 0.0)
+        accel = jnp.where(ego_action == self.a_slow, jnp.minimum(accel, yielding), accel)
         return accel, 2.0 * (lane_target - kin.d[0])
 
     def ego_lane_target(self, kin: Kinematics, lane_target, ego_action):
@@ -265,7 +317,8 @@ class Scenario:
         if self.kind == "left_turn":
             return lane_target
         settled = jnp.abs(kin.d[0] - lane_target) < 0.1 * self.lane_width
-        delta = jnp.where(ego_action == 1, self.lane_width, jnp.where(ego_action == 2, -self.lane_width, 0.0))
+        delta = jnp.where(ego_action == self.a_left, self.lane_width,
+                          jnp.where(ego_action == self.a_right, -self.lane_width, 0.0))
         new = lane_target + delta
         ok = settled & (new >= -1e-3) & (new <= self.max_offset + 1e-3)
         return jnp.where(ok, new, lane_target)
@@ -276,7 +329,8 @@ class Scenario:
             return jnp.ones((len(self.actions),), bool)
         targets = jax.vmap(lambda a: self.ego_lane_target(state.kin, state.lane_target[0], a))(
             jnp.arange(len(self.actions)))
-        return (jnp.arange(len(self.actions)) == 0) | (targets != state.lane_target[0])
+        lane_keeping = (jnp.arange(len(self.actions)) == 0) | (jnp.arange(len(self.actions)) == self.a_slow)
+        return lane_keeping | (targets != state.lane_target[0])
 
     def fallback_action(self, state: WorldState):
         """() int32, the safe action when the planner finds no policy within the risk bound:
@@ -296,6 +350,7 @@ class Scenario:
     # -------------------------------------------------------------------- step
     def advance(self, state: WorldState, ego_action) -> WorldState:
         """One control period of the world, without freezing finished trials."""
+        state = state.replace(lc_start_s=self.lane_change_starts(state))
         accel, lat, waiting = self.agent_controls(state)
         noise_a, noise_lat, phase = drivers.actuation_noise(state.noise_phase, state.style)
         moving = state.kin.v > 0.5
@@ -303,10 +358,11 @@ class Scenario:
         lat = lat + jnp.where(moving, noise_lat, 0.0)
         target0 = self.ego_lane_target(state.kin, state.lane_target[0], ego_action)
         if self.kind == "left_turn":
-            gap, v_lead = FAR, 0.0
+            gap, v_lead, slow = FAR, 0.0, 0.0
         else:
-            gap, v_lead = self._leader(0, state.kin, state.kin.d[0], target0, state.mask)
-        ego_a, ego_lat = self.ego_controls(state.kin, target0, ego_action, gap, v_lead)
+            gap, v_lead = self.ego_leader(state.kin, target0, state.mask)
+            slow = self.slow_down_speed(state.kin, state.mask)
+        ego_a, ego_lat = self.ego_controls(state.kin, target0, ego_action, gap, v_lead, slow)
         accel, lat = accel.at[0].set(ego_a), lat.at[0].set(ego_lat)
         kin = step_kinematics(state.kin, accel, lat, self.dt, self.substeps, self.limits)
         lane_start = state.lane_start.at[0].set(jnp.where(target0 != state.lane_target[0], kin.d[0],
@@ -353,10 +409,11 @@ class Scenario:
                                 v=state.kin.v.at[0].set(kin.v[0]), d=state.kin.d.at[0].set(kin.d[0]),
                                 vd=state.kin.vd)
             if self.kind == "left_turn":
-                gap, v_lead = FAR, 0.0
+                gap, v_lead, slow = FAR, 0.0, 0.0
             else:
-                gap, v_lead = self._leader(0, others, kin.d[0], target_new, state.mask)
-            ego_a, ego_lat = self.ego_controls(kin, target_new, a, gap, v_lead)
+                gap, v_lead = self.ego_leader(others, target_new, state.mask)
+                slow = self.slow_down_speed(others, state.mask)
+            ego_a, ego_lat = self.ego_controls(kin, target_new, a, gap, v_lead, slow)
             ego_only = Kinematics(*(x[:1] for x in kin))
             nk = step_kinematics(ego_only, ego_a[None], ego_lat[None], self.dt, self.substeps, self.limits)
             kin = Kinematics(*(x.at[0].set(y[0]) for x, y in zip(kin, nk)))
