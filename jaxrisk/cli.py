@@ -371,6 +371,17 @@ def _cmd_real_eval(args) -> int:
     return 0
 
 
+def _cmd_check_world(args) -> int:
+    from .experiments.world_check import check_world, format_check
+
+    cfg = load_config(args.config)
+    with _backend(args) as backend:
+        result = check_world(cfg, args.trials, args.seed, Path(args.out), _gps_root(args), backend=backend)
+    print(format_check(result))
+    print(f"wrote {args.out}/world_check.json")
+    return 0
+
+
 def _cmd_convert(args) -> int:
     from .data.gps_lane_changes import convert
 
@@ -513,6 +524,16 @@ def _add_data_commands(sub) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--quick", action="store_true", help="small smoke run")
     s.set_defaults(func=_cmd_real_eval)
+
+    s = sub.add_parser("check-world", help="lane change: calibrate the lateral move against the GPS recordings "
+                       "and check that cut-ins separate oracle from risky (world_check.json)")
+    s.add_argument("--config", default="lane_change")
+    s.add_argument("--trials", type=argtypes.positive_int, default=300)
+    s.add_argument("--seed", type=int, default=7)
+    s.add_argument("--data", default=None, help=gps_help)
+    _add_backend_options(s)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=_cmd_check_world)
 
     s = sub.add_parser("convert", help="convert recordings to the generic tracks CSV")
     s.add_argument("dataset", choices=["gps-lane-changes"])
