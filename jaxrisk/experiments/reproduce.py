@@ -6,14 +6,16 @@ closed-loop sweeps chunk by chunk instead of starting over):
 1. demonstrations and scenario figures (``FIGURES/scenario_*.png``, ``FIGURES`` = ``--figures``,
    default ``figures/``);
 2. intent evaluation, ``OUT/<scenario>/intent.json``;
-3. Table 1: ``OUT/<scenario>/results.json`` and ``trials.csv`` for the paper's rows, and one
-   trial figure per scenario (``figures/trial_*.png``);
+3. Table 1: ``OUT/<scenario>/results.json`` and ``trials.csv`` for the paper's rows and
+   ``oracle``, and one trial figure per scenario (``figures/trial_*.png``); for the lane change
+   also ``OUT/lane_change/world_check.json`` (``world_check``: the lateral move against the GPS
+   recordings, the rows' near collisions by kind);
 3b. model mismatch: ``OUT/<scenario>/mismatch.json`` (the mismatch signal's calibration, false
    alarms on the held-out nominal drivers, detection on shifted ones) and the shifted-driver
    sweep ``OUT/<scenario>_shifted/`` (the ``<scenario>_shifted`` config's drivers, planned with the
    tubes and calibration of the nominal world; rows ``SHIFTED_ROWS``);
-4. the risk-bound sweep (Fig. 5), ``OUT/risk_sweep/risk_sweep.json`` and
-   ``figures/risk_sweep.png``;
+4. the risk-bound sweeps (Fig. 5), ``OUT/risk_sweep/`` (left turn, the paper's bounds) and
+   ``OUT/risk_sweep_lane_change/`` (``RISK_SWEEPS``), each with ``figures/<dir>.png``;
 5. the planning-time profile (Fig. 7), ``OUT/profile/planning_time.json`` and
    ``figures/planning_time.png``;
 6. tube refinement and the real-data evaluation, ``OUT/refine/*.json``, ``figures/refine.png``;
@@ -39,16 +41,24 @@ from .planners import PlannerSpec
 from .profile import run_profile
 from .refine_report import run_refine_report
 from .sweep import load_row, run_risk_sweep, run_sweep
+from .world_check import classify_near_collisions, format_calibration, lane_change_calibration
 
 CONFIGS = ("left_turn", "lane_change")
 """The shipped configs the reproduction runs (``jaxrisk.config.load_config`` takes names)."""
-# Table 1 of the paper: (planner, risk bound) -> (success %, completion time s).
+# Table 1 of the paper: (planner, risk bound) -> (success %, completion time s);
+
+# ``oracle`` (each agent's true maneuver) is ours, not the paper's: (None, None).
 PAPER_TABLE1 = {
-    "left_turn": {("conservative", 0.001): (100.0, 9.60), ("risky", 0.001): (56.8, 4.80),
-                  ("acceleration_based", None): (82.1, 8.87), ("ours", 0.001): (100.0, 8.64)},
-    "lane_change": {("conservative", 0.001): (100.0, 26.74), ("risky", 0.001): (28.6, 19.20),
-                    ("ours", 0.001): (100.0, 24.67), ("ours", 0.01): (99.8, 23.19)},
+    "left_turn": {("oracle", 0.001): (None, None), ("conservative", 0.001): (100.0, 9.60),
+                  ("risky", 0.001): (56.8, 4.80), ("acceleration_based", None): (82.1, 8.87),
+                  ("ours", 0.001): (100.0, 8.64)},
+    "lane_change": {("oracle", 0.001): (None, None), ("conservative", 0.001): (100.0, 26.74),
+                    ("risky", 0.001): (28.6, 19.20), ("ours", 0.001): (100.0, 24.67), ("ours", 0.01): (99.8, 23.19)},
 }
+RISK_SWEEPS = {"left_turn": ("risk_sweep", PAPER_FIG5["risk_bound"]),
+               "lane_change": ("risk_sweep_lane_change", (0.0001, 0.001, 0.01, 0.1, 0.5))}
+"""Per scenario: the risk-bound sweep's directory (and figure name) and its bounds. The paper's
+Fig. 5 is the left turn's; the lane change's has no paper counterpart."""
 
 SHIFTED_ROWS = {
     "left_turn": [("conservative", 0.001), ("risky", 0.001), ("acceleration_based", None), ("ours", 0.001)],
@@ -134,6 +144,11 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
         ours = next(s for s in specs if s.name == "ours")
         data = load_row(out / name / "chunks" / ours.row)
         plot_trial(cfg, data, 0, ours.label, figures_dir / f"trial_{name}.png")
+        if cfg.kind == "lane_change":
+            check = {"calibration": lane_change_calibration(cfg, demos),
+                     "near_collisions": {s.row: classify_near_collisions(cfg, load_row(out / name / "chunks" / s.row))
+                                         for s in specs}}
+            (out / name / "world_check.json").write_text(json.dumps(check, indent=2))
         timings[f"{name}_table1"] = time.perf_counter() - t0
 
         t0 = _step(f"{name}: model mismatch (shifted drivers, tubes of the nominal world)")
@@ -152,12 +167,12 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
                    figures_dir / f"trial_{name}_shifted.png")
         timings[f"{name}_shifted"] = time.perf_counter() - t0
 
-        if name == "left_turn":
-            t0 = _step("left_turn: risk-bound sweep (Fig. 5)")
-            run_risk_sweep(cfg, model, PAPER_FIG5["risk_bound"], trials=n, seed=cfg.experiment.seed,
-                           out_dir=out / "risk_sweep", resume=True, backend=backend)
-            shutil.copyfile(out / "risk_sweep" / "risk_sweep.png", figures_dir / "risk_sweep.png")
-            timings["risk_sweep"] = time.perf_counter() - t0
+        t0 = _step(f"{name}: risk-bound sweep (Fig. 5)")
+        sweep_dir, bounds = RISK_SWEEPS[name]
+        run_risk_sweep(cfg, model, list(bounds), trials=n, seed=cfg.experiment.seed, out_dir=out / sweep_dir,
+                       resume=True, backend=backend)
+        shutil.copyfile(out / sweep_dir / "risk_sweep.png", figures_dir / f"{sweep_dir}.png")
+        timings[sweep_dir] = time.perf_counter() - t0
 
     t0 = _step("planning-time profile (Fig. 7)")
     grid = settings.profile
@@ -257,6 +272,45 @@ def mismatch_section(out: Path) -> list[str]:
     return lines + [""]
 
 
+def _risk_sweep_section(out: Path, name: str) -> list[str]:
+    sweep_dir, _ = RISK_SWEEPS[name]
+    path = out / sweep_dir / "risk_sweep.json"
+    if not path.exists():
+        return []
+    sweep = json.loads(path.read_text())
+    paper5 = dict(zip(PAPER_FIG5["risk_bound"], zip(PAPER_FIG5["success_pct"], PAPER_FIG5["completion_s"]))) \
+        if name == "left_turn" else {}
+    lines = [f"## Risk-bound sweep (Fig. 5, {name})", "",
+             "| Δ | success % [95 % CI] | paper % | completion s | paper s | observed near-collision rate "
+             "[95 % CI] | at or below Δ | claimed execution risk (mean of chained per-trial claims) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for row, cal in zip(sweep["rows"], sweep["calibration"]):
+        ps, pt = paper5.get(row["risk_bound"], ("-", "-"))
+        ci, oc = row["success_ci95"], cal["observed_ci95"]
+        ct = row["completion_time_s"]["mean"]
+        lines.append(f"| {row['risk_bound']} | {_pct(row['success_rate'])} [{_pct(ci[0])}, {_pct(ci[1])}] | {ps} | "
+                     f"{'-' if ct is None else f'{ct:.2f}'} | {pt} | {cal['observed_collision_rate']:.4f} "
+                     f"[{oc[0]:.4f}, {oc[1]:.4f}] | {'yes' if oc[0] <= row['risk_bound'] else 'NO'} | "
+                     f"{cal['claimed']['chained_trial_mean']:.2e} |")
+    mono = sweep["monotone"]
+    return lines + ["", f"Monotone within intervals: success {mono['success_decreasing']}, completion time "
+                        f"{mono['completion_time_decreasing']}.", ""]
+
+
+def _world_check_section(out: Path) -> list[str]:
+    path = out / "lane_change" / "world_check.json"
+    if not path.exists():
+        return []
+    check = json.loads(path.read_text())
+    lines = ["## Lane-change world check", "", "```", format_calibration(check["calibration"]), "```", "",
+             "Near collisions of the Table 1 rows by kind (nearest agent's maneuver, its position relative to the "
+             "ego, whether it or the ego was changing lanes):", ""]
+    for row, kinds in check["near_collisions"].items():
+        text = "; ".join(f"{n} {k}" for k, n in kinds.items()) or "none"
+        lines.append(f"- {row}: {text}")
+    return lines + [""]
+
+
 def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL) -> str:
     lines = ["# jaxrisk reproduction report", "",
              "Generated by `jaxrisk reproduce`; every number below is read from the JSON files next to this "
@@ -285,22 +339,9 @@ def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL) 
     for name in CONFIGS:
         lines += _table1(out, name)
     lines += mismatch_section(out)
-    sweep = json.loads((out / "risk_sweep" / "risk_sweep.json").read_text())
-    lines += ["## Risk-bound sweep (Fig. 5, left turn)", "",
-              "| Δ | success % [95 % CI] | paper % | completion s | paper s | observed near-collision rate "
-              "[95 % CI] | claimed execution risk (mean of chained per-trial claims) |",
-              "|---|---|---|---|---|---|---|"]
-    paper5 = dict(zip(PAPER_FIG5["risk_bound"], zip(PAPER_FIG5["success_pct"], PAPER_FIG5["completion_s"])))
-    for row, cal in zip(sweep["rows"], sweep["calibration"]):
-        ps, pt = paper5.get(row["risk_bound"], (None, None))
-        ci, oc = row["success_ci95"], cal["observed_ci95"]
-        ct = row["completion_time_s"]["mean"]
-        lines.append(f"| {row['risk_bound']} | {_pct(row['success_rate'])} [{_pct(ci[0])}, {_pct(ci[1])}] | {ps} | "
-                     f"{'-' if ct is None else f'{ct:.2f}'} | {pt} | {cal['observed_collision_rate']:.4f} "
-                     f"[{oc[0]:.4f}, {oc[1]:.4f}] | {cal['claimed']['chained_trial_mean']:.2e} |")
-    mono = sweep["monotone"]
-    lines += ["", f"Monotone within intervals: success {mono['success_decreasing']}, completion time "
-                  f"{mono['completion_time_decreasing']}.", ""]
+    for name in CONFIGS:
+        lines += _risk_sweep_section(out, name)
+    lines += _world_check_section(out)
     prof = json.loads((out / "profile" / "planning_time.json").read_text())
     lines += ["## Planning time (Fig. 7, lane change, RAO*)", "",
               "| agents | H | median ms | p95 ms | risk tables ms | search ms | nodes expanded | status |",

@@ -9,8 +9,9 @@
   duration is usually measured from trajectories; literature reviewed by Toledo & Zohar 2007
   puts the mean at 5-6 s) and the peak lateral speed ``1.875 |W| / D``.
 - :func:`classify_near_collisions`: what each near collision of a closed-loop row was: the
-  nearest agent's position relative to the ego (ahead / beside / behind: the centre distance
-  along the road beyond, within or behind one vehicle length), and whether the agent or the ego
+  nearest agent's position relative to the ego (ahead / beside / behind: its centre more than
+  ``AHEAD_M`` in front of the ego's, within that, or more than that behind; a near collision is
+  a centre distance under 3 m, so the two always overlap along the road), and whether the agent or the ego
   was changing lanes (more than ``CHANGING_M`` off the lane it started in / off a lane centre).
   The world's principle: a started maneuver is visible early enough that an ego that reads it
   (``oracle``) avoids the conflict, while one that ignores intentions (``risky``) does not; its
@@ -33,6 +34,9 @@ from .results import TrialRecords
 CHANGING_M = 0.3
 """Lateral distance (m) from the start lane (agent) or from a lane centre (ego) that counts as
 changing lanes: beyond the drift of lane keeping (sigma 0.05 m/s lateral noise)."""
+AHEAD_M = 1.5
+"""Along-road centre offset (m, a third of a vehicle length) beyond which the agent is ahead of
+(or behind) the ego rather than beside it."""
 PERCENTILES = (10, 50, 90)
 
 
@@ -112,7 +116,7 @@ def lane_change_calibration(cfg: ScenarioConfig, demos: Demonstrations, gps_root
 def classify_near_collisions(cfg: ScenarioConfig, rec: TrialRecords) -> dict:
     """Counts of a row's near collisions by kind (module docstring): keys
     ``"<agent maneuver> <ahead|beside|behind> <agent changing|agent in lane> <ego changing|ego in lane>"``."""
-    w, length = cfg.world.lane_width_m, cfg.world.vehicle_length_m
+    w = cfg.world.lane_width_m
     names = cfg.agents.maneuvers
     kinds = Counter()
     for i in np.flatnonzero(rec.outcome == 1):
@@ -121,7 +125,7 @@ def classify_near_collisions(cfg: ScenarioConfig, rec: TrialRecords) -> dict:
         dist = np.where(rec.agent_mask[i], np.linalg.norm(pos[1:] - pos[0], axis=-1), np.inf)
         j = int(np.argmin(dist))
         dx = pos[1 + j, 0] - pos[0, 0]
-        where = "ahead" if dx > length else ("behind" if dx < -length else "beside")
+        where = "ahead" if dx > AHEAD_M else ("behind" if dx < -AHEAD_M else "beside")
         agent_moving = abs(pos[1 + j, 1] - rec.positions[i, 0, 1 + j, 1]) > CHANGING_M
         ego_off_centre = abs(pos[0, 1] - w * np.round(pos[0, 1] / w)) > CHANGING_M
         kinds[f"{names[rec.agent_maneuver[i, j]]} {where} "
