@@ -80,7 +80,7 @@ def test_acceleration_based_waits_for_a_forward_agent_and_turns_for_a_braking_on
     states = loop.kernels.reset(keys)
     forced = jax.vmap(lambda k, m: sc.reset(k, maneuver=m))(keys, jnp.array([[0], [1]], jnp.int32))
     # No hesitation for the forward driver, early braking for the slow one.
-    style = forced.style._replace(hesitate=forced.style.hesitate.at[:, 1].set(0.0),
+    style = forced.style.replace(hesitate=forced.style.hesitate.at[:, 1].set(0.0),
                                   onset_s=forced.style.onset_s.at[:, 1].set(0.4))
     states = forced.replace(style=style)
     committed = jnp.zeros((2,), bool)

@@ -36,7 +36,9 @@ def _settings(response, **kw):
 def toy_model():
     model = flt.make_intent_model(clean_library(), W, successors=["east", "hold", "east"])
     # A window moving east at 10 m/s, 1 m per clock, at half the tubes' 2 m per clock.
-    return model._replace(mismatch=mm.MismatchCalibration(jnp.float32(20.0), jnp.float32(0.01), jnp.int32(1)))
+    calibration = mm.MismatchCalibration(threshold=jnp.float32(20.0), false_alarm_rate=jnp.float32(0.01),
+                                         windows=jnp.int32(1))
+    return model.replace(mismatch=calibration)
 
 
 EAST_SLOW = np.stack([np.arange(W, dtype=np.float32) * 1.0, np.zeros(W, np.float32)], -1)
@@ -82,7 +84,7 @@ def test_physics_response_adds_the_constant_velocity_branch(toy_model):
 
 def test_unflagged_prediction_is_the_tubes(toy_model):
     prior = flt.uniform_log_prior(toy_model.lib)
-    off = perceive(toy_model._replace(mismatch=None), _settings(MismatchResponse.PHYSICS), prior, EAST_TUBE)
+    off = perceive(toy_model.replace(mismatch=None), _settings(MismatchResponse.PHYSICS), prior, EAST_TUBE)
     for response in MismatchResponse:
         seen = perceive(toy_model, _settings(response), prior, EAST_TUBE)
         assert not bool(seen.flagged)

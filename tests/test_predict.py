@@ -105,11 +105,11 @@ def test_validate_names_the_broken_invariant(lib, model):
     pred = predict(model, log_post, np.zeros((1, 2), np.float32), horizon=3, eps=0.0, max_branches=8)
     pred.validate()
     broken = {
-        "shape": pred._replace(mean=pred.mean[:, :2]),
-        "sum to 1": pred._replace(pruned_mass=pred.pruned_mass + 0.1),
-        "padding": pred._replace(prob=pred.prob.at[-1].set(0.01), valid=pred.valid.at[-1].set(False)),
-        "lower triangular": pred._replace(chol=pred.chol.at[0, 0, 0, 1].set(0.3)),
-        "not finite": pred._replace(mean=pred.mean.at[0, 0, 0].set(np.nan)),
+        "shape": pred.replace(mean=pred.mean[:, :2]),
+        "sum to 1": pred.replace(pruned_mass=pred.pruned_mass + 0.1),
+        "padding": pred.replace(prob=pred.prob.at[-1].set(0.01), valid=pred.valid.at[-1].set(False)),
+        "lower triangular": pred.replace(chol=pred.chol.at[0, 0, 0, 1].set(0.3)),
+        "not finite": pred.replace(mean=pred.mean.at[0, 0, 0].set(np.nan)),
     }
     for expected, bad in broken.items():
         with pytest.raises(ValueError, match=expected):

@@ -1,6 +1,7 @@
 """Tube refinement: windows, parametrisation, objective value and gradients, optimisation,
 determinism, save/load, real-data smoke run."""
 
+import dataclasses
 import json
 from types import SimpleNamespace
 
@@ -213,7 +214,7 @@ def test_gradient_matches_finite_differences(lib, windows, scheme):
             lambda p: rf.objective(p, lib64, successor, batch, scheme=scheme)[0]))
         f = lambda p: value_and_grad(p)[0]          # one compilation serves both
         grads = value_and_grad(params)[1]
-        fields = rf.TubeParams._fields
+        fields = tuple(f.name for f in dataclasses.fields(rf.TubeParams))
         if scheme == "window":
             assert float(grads.switch_logit) == 0.0      # documented: no effect there
             fields = tuple(k for k in fields if k != "switch_logit")
@@ -224,8 +225,8 @@ def test_gradient_matches_finite_differences(lib, windows, scheme):
             for k in flat:
                 e = np.zeros(x.size)
                 e[k] = FD_STEP
-                plus = params._replace(**{name: jnp.asarray(x + e.reshape(x.shape))})
-                minus = params._replace(**{name: jnp.asarray(x - e.reshape(x.shape))})
+                plus = params.replace(**{name: jnp.asarray(x + e.reshape(x.shape))})
+                minus = params.replace(**{name: jnp.asarray(x - e.reshape(x.shape))})
                 fd = (float(f(plus)) - float(f(minus))) / (2 * FD_STEP)
                 np.testing.assert_allclose(g.ravel()[k], fd, rtol=FD_RTOL, atol=FD_ATOL,
                                            err_msg=f"{name}[{k}]")

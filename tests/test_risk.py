@@ -443,9 +443,9 @@ def test_masked_agent_padding_and_ignored_extra_steps():
     base = build(ego, pred, mask, draws)
     # NaN beyond H*c, in padding branches and in the masked agent change nothing and flag nothing.
     mean = pred.mean.at[:, :, H * C_STEPS :].set(jnp.nan).at[0, -1].set(jnp.nan).at[1].set(jnp.nan)
-    noisy = pred._replace(mean=mean, prob=pred.prob.at[1].set(jnp.nan), maneuver=pred.maneuver.at[1].set(99))
+    noisy = pred.replace(mean=mean, prob=pred.prob.at[1].set(jnp.nan), maneuver=pred.maneuver.at[1].set(99))
     other = build(ego, noisy, mask, draws)
-    for a, b in zip(base, other):
+    for a, b in zip(jax.tree.leaves(base), jax.tree.leaves(other)):
         np.testing.assert_array_equal(a, b)
     assert not np.any(other.bad_input)
     np.testing.assert_array_equal(other.step_risk[1], 0.0)
@@ -462,7 +462,7 @@ def test_bad_inputs_are_flagged_and_conservative():
     draws = agent_branch_draws(jax.random.key(4), N_AGENTS, N_BRANCHES, K_TABLE)
     mask = np.ones(N_AGENTS, bool)
     # NaN in the first step of every valid branch of agent 0: collision in step 0 for every draw.
-    bad = build(ego, pred._replace(chol=pred.chol.at[0, :, 0].set(jnp.nan)), mask, draws)
+    bad = build(ego, pred.replace(chol=pred.chol.at[0, :, 0].set(jnp.nan)), mask, draws)
     np.testing.assert_array_equal(bad.bad_input, [True, False])
     filled = np.asarray(bad.prefix_prob[0, 0]) > 0
     np.testing.assert_allclose(np.asarray(bad.step_risk[0, :, 0])[:, filled], 1.0)
@@ -471,7 +471,7 @@ def test_bad_inputs_are_flagged_and_conservative():
     np.testing.assert_array_equal(bad.prefix_surv_prob[0, :, 1], 0.0)
     assert np.all(np.isfinite(bad.step_risk_se))
     # An out-of-range label drops the branch and flags the agent.
-    dropped = build(ego, pred._replace(maneuver=pred.maneuver.at[1, 0, 0].set(M)), mask, draws)
+    dropped = build(ego, pred.replace(maneuver=pred.maneuver.at[1, 0, 0].set(M)), mask, draws)
     np.testing.assert_array_equal(dropped.bad_input, [False, True])
     np.testing.assert_allclose(
         float(jnp.sum(dropped.prefix_prob[1, 0])), float(jnp.sum(pred.prob[1]) - pred.prob[1, 0]), atol=FLOAT_TOL
@@ -488,7 +488,7 @@ def test_tables_deterministic_and_batched_vmap_matches_loop():
     mask = np.ones(N_AGENTS, bool)
     single = [build(ego, p, mask, draws) for p in preds]
     again = build(ego, preds[0], mask, draws)
-    for a, b in zip(single[0], again):
+    for a, b in zip(jax.tree.leaves(single[0]), jax.tree.leaves(again)):
         np.testing.assert_array_equal(a, b)
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *preds)
     vmapped = jax.vmap(lambda p: build(ego, p, mask, draws))(stacked)
@@ -497,7 +497,7 @@ def test_tables_deterministic_and_batched_vmap_matches_loop():
     mapped = risk_tables_batched(egos, stacked, masks, draws, RADIUS, batch_size=2, **static)
     for batched in (vmapped, mapped):
         for i, table in enumerate(single):
-            for a, b in zip(table, jax.tree.map(lambda x: x[i], batched)):
+            for a, b in zip(jax.tree.leaves(table), jax.tree.leaves(jax.tree.map(lambda x: x[i], batched))):
                 np.testing.assert_allclose(a, b, atol=1e-7)
     assert isinstance(again, RiskTable)
 
@@ -514,7 +514,7 @@ def test_table_shape_errors():
     with pytest.raises(ValueError, match="draws"):
         build(ego, pred, mask, draws[:, :2])
     with pytest.raises(ValueError, match="shorter"):
-        build(ego, pred._replace(maneuver=pred.maneuver[:, :, :5], mean=pred.mean[:, :, :5], chol=pred.chol[:, :, :5]), mask, draws)
+        build(ego, pred.replace(maneuver=pred.maneuver[:, :, :5], mean=pred.mean[:, :, :5], chol=pred.chol[:, :, :5]), mask, draws)
 
 
 def test_encode_prefix():
@@ -557,7 +557,7 @@ def test_skipping_far_branches_changes_no_number(branches):
     far[0, ::2, :, 1] = 60.0  # agent 0: every other branch far to the side
     if branches == 8:
         far[1, :, :, 1] = 60.0  # agent 1: its whole block far
-    pred = pred._replace(mean=pred.mean + far)
+    pred = pred.replace(mean=pred.mean + far)
     mask = np.ones(N_AGENTS, bool)
     draws = agent_branch_draws(jax.random.key(11), N_AGENTS, branches, K_TABLE)
     table = build(ego, pred, mask, draws)

@@ -251,7 +251,7 @@ def test_polar_tables_match_exact_union_reference_and_chain():
     # Error estimates are finite, non-negative, and zero where there is no mass.
     assert np.all(np.isfinite(table.step_risk_se)) and np.all(np.asarray(table.step_risk_se) >= 0)
     # Deterministic: same nodes, same numbers.
-    for a, b in zip(table, build(ego, pred, mask, nodes)):
+    for a, b in zip(jax.tree.leaves(table), jax.tree.leaves(build(ego, pred, mask, nodes))):
         np.testing.assert_array_equal(a, b)
 
 
@@ -265,7 +265,7 @@ def test_polar_skip_is_exact():
     pred = random_prediction(11, s=branches)
     far = np.zeros((N_AGENTS, branches, 1, 2), np.float32)
     far[1, :, :, 1] = 60.0  # agent 1: its whole block far
-    pred = pred._replace(mean=pred.mean + far)
+    pred = pred.replace(mean=pred.mean + far)
     mask = np.ones(N_AGENTS, bool)
     nodes = estimator_nodes("polar", jax.random.key(11), N_AGENTS, branches, N_TABLE)
     skipped = build(ego, pred, mask, nodes)
@@ -279,7 +279,7 @@ def test_polar_skip_is_exact():
         tables.far_from_every_path = original
     assert bool(original(jnp.asarray(ego), pred.mean[1, :, : H * C_STEPS], pred.chol[1, :, : H * C_STEPS],
                          pred.valid[1], RADIUS**2, jnp.full((branches,), polar.R_MAX)))
-    for a, b in zip(skipped, unskipped):
+    for a, b in zip(jax.tree.leaves(skipped), jax.tree.leaves(unskipped)):
         np.testing.assert_array_equal(a, b)
     assert np.max(np.asarray(skipped.step_risk[0])) > 0.05
 
@@ -289,7 +289,7 @@ def test_polar_bad_inputs_are_flagged_and_conservative():
     pred = random_prediction(4)
     mask = np.ones(N_AGENTS, bool)
     nodes = estimator_nodes("polar", jax.random.key(4), N_AGENTS, N_BRANCHES, N_TABLE)
-    bad = build(ego, pred._replace(chol=pred.chol.at[0, :, 0].set(jnp.nan)), mask, nodes)
+    bad = build(ego, pred.replace(chol=pred.chol.at[0, :, 0].set(jnp.nan)), mask, nodes)
     np.testing.assert_array_equal(bad.bad_input, [True, False])
     filled = np.asarray(bad.prefix_prob[0, 0]) > 0
     np.testing.assert_allclose(np.asarray(bad.step_risk[0, :, 0])[:, filled], 1.0)

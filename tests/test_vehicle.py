@@ -300,7 +300,7 @@ def test_exact_no_worse_than_rao_star_and_both_within_bound(size, delta):
 def test_invalid_tables_are_rejected():
     m = BranchModel(np.random.default_rng(1), 1, 2, 2, 2)
     t = m.tables()
-    bad = t._replace(risk=t.risk._replace(step_risk=np.where(t.risk.step_risk >= 0, np.nan, 0.0)))
+    bad = t.replace(risk=t.risk.replace(step_risk=np.where(t.risk.step_risk >= 0, np.nan, 0.0)))
     with pytest.raises(ValueError, match="NaN"):
         VehicleProblem(bad, action_costs=COSTS, decision_s=DECISION_S, goal_s=50.0, max_speed=V_MAX,
                        num_maneuvers=2, epsilon=0.0)

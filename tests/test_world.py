@@ -130,9 +130,9 @@ def test_near_collision_detection(left_turn_cfg):
         start_y = float(state.route[1, 1])
         s = start_y - agent_xy[1]
         lateral = agent_xy[0] - float(state.route[1, 0])  # heading south, so left is +x
-        return state.replace(kin=state.kin._replace(s=state.kin.s.at[1].set(s), d=state.kin.d.at[1].set(lateral),
+        return state.replace(kin=state.kin.replace(s=state.kin.s.at[1].set(s), d=state.kin.d.at[1].set(lateral),
                                                     v=state.kin.v.at[1].set(0.0)),
-                             style=state.style._replace(desired_speed=state.style.desired_speed.at[1].set(0.0)))
+                             style=state.style.replace(desired_speed=state.style.desired_speed.at[1].set(0.0)))
 
     close = place((ego[0], ego[1] + d_s - 0.5))
     assert abs(float(sc.ego_agent_distance(close)[0]) - (d_s - 0.5)) < 1e-3

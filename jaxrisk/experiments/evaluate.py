@@ -46,6 +46,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from ..config import ScenarioConfig
@@ -90,9 +91,9 @@ def recognizer_outcomes(cfg: ScenarioConfig, lib: TubeLibrary, windows: Windows,
                 idx = np.concatenate([idx, np.full(EVAL_CHUNK - k, idx[-1])])
             out = mt.window_outcomes(model, windows.take(idx), scheme=i.scheme, eps=i.epsilon,
                                      max_branches=i.max_branches)
-            parts.append(mt.Outcomes(*(np.asarray(x)[:k] for x in out)))
+            parts.append(jax.tree.map(lambda x: np.asarray(x)[:k], out))
             bar.update(k)
-    out = mt.Outcomes(*(np.concatenate([p[f] for p in parts]) for f in range(4)))
+    out = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
     mt.check_finite_outcomes(out, "evaluate")
     return out
 

@@ -23,10 +23,9 @@ so padded entries never influence the result.
 Ties in the backtracking are broken in the order diagonal, then (i-1, j), then (i, j-1).
 """
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 _INF = jnp.inf
 
@@ -76,7 +75,8 @@ def accumulated_cost(a, b):
     return diags[i + j, i]
 
 
-class WarpingPath(NamedTuple):
+@struct.dataclass
+class WarpingPath:
     """An optimal warping path, stored backwards from (la-1, lb-1) to (0, 0).
 
     Fields (K = T_a + T_b - 1, the longest possible path):

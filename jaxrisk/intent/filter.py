@@ -33,11 +33,11 @@ from every tube is not an error in log space: it gives a finite but very low
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 from jax.scipy.special import logsumexp
 
 from ..options import Scheme, values
@@ -48,7 +48,8 @@ SCHEMES = values(Scheme)
 HOLD = -1
 
 
-class Transitions(NamedTuple):
+@struct.dataclass
+class Transitions:
     """PHA discrete transitions (module docstring).
 
     Fields:
@@ -60,7 +61,8 @@ class Transitions(NamedTuple):
     switch_prob: jax.Array
 
 
-class IntentModel(NamedTuple):
+@struct.dataclass
+class IntentModel:
     """Everything the recognizer needs for one scenario (a pytree; share it across agents).
 
     Fields:
@@ -80,7 +82,8 @@ class IntentModel(NamedTuple):
     mismatch: object = None
 
 
-class FilterResult(NamedTuple):
+@struct.dataclass
+class FilterResult:
     """One filter update for one agent.
 
     Fields:
@@ -157,7 +160,7 @@ def _temper(tables: LikelihoodTables, inv_temperature) -> LikelihoodTables:
 def temper_model(model: IntentModel, temperature) -> IntentModel:
     """``model`` with every eq.-5 log-likelihood divided by ``temperature`` (> 0); jittable."""
     inv = 1.0 / jnp.asarray(temperature, model.lib.mean.dtype)
-    return model._replace(window=_temper(model.window, inv), pair=_temper(model.pair, inv))
+    return model.replace(window=_temper(model.window, inv), pair=_temper(model.pair, inv))
 
 
 def library_intent_model(lib: TubeLibrary, window: int,

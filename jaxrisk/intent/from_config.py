@@ -122,7 +122,7 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
     model = library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
     # A recorded config has no world to calibrate on: its recognizer reports no mismatch.
     if (cfg.mismatch.enabled and cfg.simulated) if calibrate is None else calibrate:
-        model = model._replace(mismatch=calibrate_mismatch(cfg, model))
+        model = model.replace(mismatch=calibrate_mismatch(cfg, model))
     return model
 
 

@@ -56,11 +56,10 @@ evaluation, kept as the readable specification and for tests.
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from ..options import CovSource, ShortRule, values
 from .tubes import TubeLibrary
@@ -70,7 +69,8 @@ COV_SOURCES = values(CovSource)
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 
-class LikelihoodTables(NamedTuple):
+@struct.dataclass
+class LikelihoodTables:
     """Tube-side precomputation of eq. 5 for windows of w points.
 
     Fields:

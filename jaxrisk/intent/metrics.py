@@ -8,12 +8,13 @@ errors from the last two observed points.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 from jax.scipy.special import logsumexp
 
 from . import predict as pr
@@ -46,7 +47,8 @@ def pair_metrics(pred: pr.Prediction, window, future, key, k_samples: int):
     return err_mean, err_samples, nll, err_cv
 
 
-class Outcomes(NamedTuple):
+@struct.dataclass
+class Outcomes:
     """The recognizer's result on N windows (``window_outcomes``).
 
     Fields:
@@ -71,7 +73,7 @@ def _outcomes(model: IntentModel, obs, future, horizon: int, scheme: str, eps: f
         log_post = window_posterior(model, o, scheme)
         pred = pr.predict(model, log_post, o, horizon, eps, max_branches, cov_mode)
         err_mean, _, nll, err_cv = pair_metrics(pred, o, f, key, 1)
-        return Outcomes(logsumexp(log_post, axis=-1), err_mean, nll, err_cv)
+        return Outcomes(log_probs=logsumexp(log_post, axis=-1), err_mean=err_mean, nll=nll, err_cv=err_cv)
 
     return jax.lax.map(lambda x: one(*x), (obs, future), batch_size=EVAL_CHUNK)
 
@@ -154,6 +156,7 @@ def summarize_outcomes(out: Outcomes, windows: Windows, select=None) -> dict:
 
 def check_finite_outcomes(out: Outcomes, what: str) -> None:
     """Raise FloatingPointError when any metric input is NaN (log_probs may be -inf)."""
-    for name, x in out._asdict().items():
+    for field in dataclasses.fields(out):
+        name, x = field.name, getattr(out, field.name)
         if np.isnan(np.asarray(x)).any():
             raise FloatingPointError(f"{what}: {name} contains NaN")

@@ -48,11 +48,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from ..config import ScenarioConfig
 from ..options import MismatchResponse
@@ -64,7 +64,8 @@ MIN_SPEED = 0.5
 """m/s (and m over the horizon): below this the physics branch takes its direction from the tubes."""
 
 
-class MismatchCalibration(NamedTuple):
+@struct.dataclass
+class MismatchCalibration:
     """The fitted part of the mismatch signal (a pytree; ``IntentModel.mismatch``).
 
     Fields (all arrays):
@@ -154,7 +155,7 @@ def add_physics_branch(pred: Prediction, window, weight: float, dt: float, cov_f
 
 def widen(pred: Prediction, factor: float) -> Prediction:
     """The ``widen`` response: every Cholesky factor times ``factor``."""
-    return pred._replace(chol=pred.chol * factor)
+    return pred.replace(chol=pred.chol * factor)
 
 
 def select(flag, a: Prediction, b: Prediction) -> Prediction:

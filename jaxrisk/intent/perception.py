@@ -4,10 +4,10 @@ and the tests: filter (eq. 6) -> optional maneuver override -> hybrid prediction
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 from jax.scipy.special import logsumexp
 
 from ..config import ScenarioConfig
@@ -51,7 +51,8 @@ def horizon_periods(cfg: ScenarioConfig) -> int:
     return int(round(cfg.intent.horizon_s / cfg.world.control_period_s))
 
 
-class Perception(NamedTuple):
+@struct.dataclass
+class Perception:
     """One agent's step: log_post (M, L) the filter's posterior (the next step's prior),
     prediction (S branches; for a flagged agent, after the mismatch response), maneuver_probs
     (M,) the recognized (or the baseline's fixed) maneuver distribution before any mismatch
@@ -112,4 +113,5 @@ def perceive(model: IntentModel, settings: RecognizerSettings, log_prior, window
                                                         ms.physics_lateral_std_mps), pred)
     elif respond and ms.response == MismatchResponse.WIDEN:
         pred = mm.select(flagged, mm.widen(pred, ms.widen_factor), pred)
-    return Perception(fr.log_post, pred, probs, fr.fallback, score, flagged, hold)
+    return Perception(log_post=fr.log_post, prediction=pred, maneuver_probs=probs, fallback=fr.fallback,
+                      mismatch_score=score, flagged=flagged, hold=hold)

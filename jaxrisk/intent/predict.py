@@ -1,10 +1,9 @@
 """Hybrid prediction (paper eqs. 7-8): future discrete states and Gaussian positions of an agent."""
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 from jax.scipy.special import logsumexp
 
 from ..options import CovSource, values
@@ -12,7 +11,8 @@ from .filter import IntentModel, filter_step
 from .tubes import TubeLibrary, cruise_frame
 
 
-class Prediction(NamedTuple):
+@struct.dataclass
+class Prediction:
     """Predicted hybrid state of ONE agent over a horizon of h control periods.
 
     Each branch s is one surviving discrete state (maneuver M, clock i) of the filtered
@@ -108,7 +108,8 @@ def _rollout(lib: TubeLibrary, successor, m0, i0, horizon: int, cov_mode: str):
     return maneuver, disp, cov
 
 
-class FutureTables(NamedTuple):
+@struct.dataclass
+class FutureTables:
     """The PHA rollout of every discrete state (M, i) over h steps; observation-independent.
 
     Fields:

@@ -59,6 +59,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import struct
 from jax.scipy.special import logsumexp
 
 from . import predict as pr
@@ -81,7 +82,8 @@ _VAL_CHUNK = 256
 # --- parameters ----------------------------------------------------------------------------------
 
 
-class TubeParams(NamedTuple):
+@struct.dataclass
+class TubeParams:
     """Free parameters of a library (M maneuvers, L clocks); a pytree for optax.
 
     Fields:
@@ -199,7 +201,8 @@ def _traced_model(lib: TubeLibrary, successor, switch_prob, temperature, window:
 # --- objective -----------------------------------------------------------------------------------
 
 
-class ObjectiveSums(NamedTuple):
+@struct.dataclass
+class ObjectiveSums:
     """Weighted sums over a batch, combined by :func:`combine` (all () float32).
 
     Fields: maneuver_nll (sum of w_n * intent term), weight (sum of w_n), future_nll (sum of
@@ -281,7 +284,7 @@ def _chunked(w: Windows, chunk: int):
     n = w.label.shape[0]
     size = -(-n // chunk) * chunk
     pad = lambda x: np.concatenate([x, np.repeat(x[-1:], size - n, axis=0)])
-    padded = Windows(*(pad(np.asarray(x)) for x in w))
+    padded = jax.tree.map(lambda x: pad(np.asarray(x)), w)
     weight = (np.arange(size) < n).astype(np.float32)
     shape = lambda x: x.reshape((size // chunk, chunk) + x.shape[1:])
     return jax.tree.map(shape, device_windows(padded)), jnp.asarray(shape(weight))

@@ -11,9 +11,11 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
+from flax import struct
 
 
-class Windows(NamedTuple):
+@struct.dataclass
+class Windows:
     """N (observed window, label, future) triples cut from demonstrations.
 
     Fields:
@@ -43,7 +45,7 @@ class Windows(NamedTuple):
 
     def take(self, idx) -> "Windows":
         idx = np.asarray(idx)
-        return Windows(*(np.asarray(x)[idx] for x in self))
+        return jax.tree.map(lambda x: np.asarray(x)[idx], self)
 
 
 def make_windows(demos, window: int, horizon: int, stride: int = 1) -> Windows:

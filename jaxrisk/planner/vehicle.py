@@ -33,11 +33,11 @@ from __future__ import annotations
 import contextlib
 import gc
 import itertools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from ..intent.predict import Prediction
 from ..risk.tables import RiskTable, risk_tables
@@ -46,7 +46,8 @@ from .problem import SearchResult
 from .registry import solve
 
 
-class PlanningTables(NamedTuple):
+@struct.dataclass
+class PlanningTables:
     """Everything one search needs; a leading trial axis B is added by vmap.
 
     risk: RiskTable (n agents, P = A^H sequences, H steps, C = M^H codes).

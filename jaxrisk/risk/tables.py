@@ -64,11 +64,11 @@ Invalid inputs (flagged per agent in ``bad_input``, never silent):
 
 import functools
 import math
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from ..intent.predict import Prediction
 from ..options import RiskEstimator, values
@@ -92,7 +92,8 @@ def estimator_nodes(estimator: str, key: jax.Array, num_agents: int, num_branche
     raise ValueError(f"unknown risk estimator {estimator!r}; expected one of {ESTIMATORS}")
 
 
-class RiskTable(NamedTuple):
+@struct.dataclass
+class RiskTable:
     """Risk tables for n agents, P = A^H ego sequences, H decision steps, C = M^H prefix codes.
 
     Fields:

@@ -6,10 +6,9 @@ are drawn once per driver, so demonstrations of one maneuver differ in timing an
 and every maneuver starts by cruising, so maneuvers are hard to tell apart at first.
 """
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from ..config import Range
 
@@ -18,7 +17,8 @@ FORWARD, SLOW_DOWN = 0, 1
 KEEP_LANE, CHANGE_LEFT, CHANGE_RIGHT = 0, 1, 2
 
 
-class DriverStyle(NamedTuple):
+@struct.dataclass
+class DriverStyle:
     """Per-driver style, all fields (V,) float32 (index 0, the ego, is unused).
 
     desired_speed: cruise speed (m/s).

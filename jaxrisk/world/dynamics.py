@@ -7,22 +7,24 @@ integrated with ``substeps`` semi-implicit Euler steps (trapezoidal in ``s``), s
 speed limits bind exactly: ``0 <= v <= max_speed``.
 """
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 
-class Limits(NamedTuple):
-    """Actuation limits shared by all vehicles (scalars, float)."""
+@struct.dataclass
+class Limits:
+    """Actuation limits shared by all vehicles (static scalars, float): max_speed (m/s),
+    max_accel and max_decel (m/s^2, both >= 0), max_lateral_speed (m/s)."""
 
-    max_speed: float
-    max_accel: float
-    max_decel: float
-    max_lateral_speed: float
+    max_speed: float = struct.field(pytree_node=False)
+    max_accel: float = struct.field(pytree_node=False)
+    max_decel: float = struct.field(pytree_node=False)
+    max_lateral_speed: float = struct.field(pytree_node=False)
 
 
-class Kinematics(NamedTuple):
+@struct.dataclass
+class Kinematics:
     """Kinematic state of V vehicles. All fields (V,) float32.
 
     s: arc length along the route (m); v: speed along the route (m/s), >= 0;

@@ -83,7 +83,8 @@ class Scenario:
         self.kind = cfg.kind
         self.dt = w.control_period_s
         self.substeps = w.substeps
-        self.limits = Limits(w.max_speed_mps, w.max_accel_mps2, w.max_decel_mps2, w.max_lateral_speed_mps)
+        self.limits = Limits(max_speed=w.max_speed_mps, max_accel=w.max_accel_mps2, max_decel=w.max_decel_mps2,
+                             max_lateral_speed=w.max_lateral_speed_mps)
         self.n_agents = cfg.agents.max_count
         self.num_vehicles = 1 + self.n_agents
         self.window = cfg.intent.window
@@ -154,7 +155,7 @@ class Scenario:
             g = self.cfg.left_turn
             dist = uniform(k_place, g.agent_start_distance_m, (n,))
             margin = uniform(jax.random.fold_in(k_place, 1), g.stop_margin_m, (n,))
-            style = style._replace(stop_s=dist - g.stop_line_m - margin)
+            style = style.replace(stop_s=dist - g.stop_line_m - margin)
             routes = jax.vmap(lambda dd: make_route(-0.5 * w, dd, -math.pi / 2))(dist)
             d0 = jnp.zeros((n,))
             target = d0
@@ -357,9 +358,9 @@ class Scenario:
             else:
                 gap, v_lead = self._leader(0, others, kin.d[0], target_new, state.mask)
             ego_a, ego_lat = self.ego_controls(kin, target_new, a, gap, v_lead)
-            ego_only = Kinematics(*(x[:1] for x in kin))
+            ego_only = jax.tree.map(lambda x: x[:1], kin)
             nk = step_kinematics(ego_only, ego_a[None], ego_lat[None], self.dt, self.substeps, self.limits)
-            kin = Kinematics(*(x.at[0].set(y[0]) for x, y in zip(kin, nk)))
+            kin = jax.tree.map(lambda x, y: x.at[0].set(y[0]), kin, nk)
             return (kin, target_new), (position(state.route[0], kin.s[0], kin.d[0]), kin.s[0])
 
         _, (path, s) = jax.lax.scan(body, (state.kin, state.lane_target[0]), jnp.arange(steps))
