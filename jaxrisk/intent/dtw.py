@@ -35,6 +35,20 @@ def _shift_down(x):
     return jnp.concatenate([jnp.full((1,), _INF, x.dtype), x[:-1]])
 
 
+def _diagonal_step(a, b, prev1, prev2, d):
+    """Anti-diagonal d of the accumulated costs from diagonals d-1 (prev1) and d-2 (prev2):
+    (T_a,) float32 holding D[i, d - i] for i = 0..T_a-1, inf where d - i is outside 0..T_b-1.
+    a (T_a, 2), b (T_b, 2) float32; before diagonal 0 both previous diagonals are all inf."""
+    ta, tb = a.shape[0], b.shape[0]
+    rows = jnp.arange(ta)
+    cols = d - rows
+    inside = (cols >= 0) & (cols < tb)
+    cost = jnp.linalg.norm(a - b[jnp.clip(cols, 0, tb - 1)], axis=-1)
+    best = jnp.minimum(jnp.minimum(_shift_down(prev1), prev1), _shift_down(prev2))
+    best = jnp.where((d == 0) & (rows == 0), 0.0, best)
+    return jnp.where(inside, cost + best, _INF)
+
+
 def _diagonals(a, b):
     """Accumulated costs along every anti-diagonal.
 
@@ -44,16 +58,10 @@ def _diagonals(a, b):
     a = jnp.asarray(a, jnp.float32)
     b = jnp.asarray(b, jnp.float32)
     ta, tb = a.shape[0], b.shape[0]
-    rows = jnp.arange(ta)
 
     def step(carry, d):
         prev1, prev2 = carry  # diagonals d-1 and d-2
-        cols = d - rows
-        inside = (cols >= 0) & (cols < tb)
-        cost = jnp.linalg.norm(a - b[jnp.clip(cols, 0, tb - 1)], axis=-1)
-        best = jnp.minimum(jnp.minimum(_shift_down(prev1), prev1), _shift_down(prev2))
-        best = jnp.where((d == 0) & (rows == 0), 0.0, best)
-        cur = jnp.where(inside, cost + best, _INF)
+        cur = _diagonal_step(a, b, prev1, prev2, d)
         return (cur, prev1), cur
 
     init = (jnp.full((ta,), _INF, jnp.float32), jnp.full((ta,), _INF, jnp.float32))
@@ -151,21 +159,15 @@ def pairwise_distances(seqs, lengths):
 
 def _distance_scan(a, la, b, lb):
     """dtw_distance without storing the diagonals: the answer is picked up in the carry at
-    diagonal la + lb - 2 (same arithmetic, so the same float32 result)."""
+    diagonal la + lb - 2 (the same :func:`_diagonal_step`, so the same float32 result)."""
     a = jnp.asarray(a, jnp.float32)
     b = jnp.asarray(b, jnp.float32)
     ta, tb = a.shape[0], b.shape[0]
-    rows = jnp.arange(ta)
     target = la + lb - 2
 
     def step(carry, d):
         prev1, prev2, found = carry
-        cols = d - rows
-        inside = (cols >= 0) & (cols < tb)
-        cost = jnp.linalg.norm(a - b[jnp.clip(cols, 0, tb - 1)], axis=-1)
-        best = jnp.minimum(jnp.minimum(_shift_down(prev1), prev1), _shift_down(prev2))
-        best = jnp.where((d == 0) & (rows == 0), 0.0, best)
-        cur = jnp.where(inside, cost + best, _INF)
+        cur = _diagonal_step(a, b, prev1, prev2, d)
         found = jnp.where(d == target, cur[la - 1], found)
         return (cur, prev1, found), None
 
