@@ -56,3 +56,24 @@ def clean_library(lengths=LENGTHS, demos=8, seed=0):
         length=jnp.asarray(lengths, jnp.int32),
         disp_cov=jnp.asarray(np.stack([pad(t[2], (0, 1)) for t in tubes_])),
         names=("east", "north", "curve"), control_period=0.2, cov_floor=0.01)
+
+
+def chained_execution_risk(table, j, p, num_maneuvers):
+    """Execution risk of ego sequence p against agent j chained over a ``RiskTable``: the
+    step risk of each decision step plus, if it survives, the survival-weighted risk of the
+    label prefixes that follow (the identity the tests check against the branch mixture)."""
+    depth = table.step_risk.shape[2]
+    m_count = num_maneuvers
+
+    def execution_risk(d, code):
+        r = float(table.step_risk[j, p, d, code])
+        if d == depth - 1:
+            return r
+        children = [code * m_count + m for m in range(m_count)]
+        mass = np.array([float(table.prefix_surv_prob[j, p, d + 1, ch]) for ch in children])
+        if mass.sum() == 0:
+            return r
+        return r + (1 - r) * sum(w / mass.sum() * execution_risk(d + 1, ch) for w, ch in zip(mass, children))
+
+    root_mass = np.asarray(table.prefix_prob[j, 0, :m_count])
+    return sum(w * execution_risk(0, g) for g, w in enumerate(root_mass))

@@ -30,6 +30,8 @@ from jaxrisk.risk.montecarlo import (
 )
 from jaxrisk.risk.tables import RiskTable, encode_prefix, risk_tables, risk_tables_batched
 
+from .conftest import chained_execution_risk
+
 Z_SIGMAS = 4.5  # MC-vs-exact tolerance in binomial standard errors
 FLOAT_TOL = 1e-5  # float32 agreement between two implementations of the same estimator
 QUAD_TOL = 1e-6  # agreement between two exact references
@@ -419,19 +421,7 @@ def test_tables_chain_to_total_mixture_risk():
                 jnp.asarray(ego[p]), pred.prob[j], pred.mean[j, :, : H * C_STEPS], pred.chol[j, :, : H * C_STEPS],
                 pred.valid[j], draws[j], RADIUS,
             )
-
-            def execution_risk(d, code):
-                r = float(table.step_risk[j, p, d, code])
-                if d == H - 1:
-                    return r
-                children = [code * M + m for m in range(M)]
-                mass = np.array([float(table.prefix_surv_prob[j, p, d + 1, ch]) for ch in children])
-                if mass.sum() == 0:
-                    return r
-                return r + (1 - r) * sum(w / mass.sum() * execution_risk(d + 1, ch) for w, ch in zip(mass, children))
-
-            root_mass = np.asarray(table.prefix_prob[j, 0, :M])
-            chained = sum(w * execution_risk(0, g) for g, w in enumerate(root_mass))
+            chained = chained_execution_risk(table, j, p, M)
             np.testing.assert_allclose(chained, float(total), atol=1e-5)
 
 

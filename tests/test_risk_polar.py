@@ -18,6 +18,7 @@ from scipy.stats import ncx2
 from jaxrisk.risk import polar
 from jaxrisk.risk.tables import estimator_nodes, risk_tables
 
+from .conftest import chained_execution_risk
 from .test_risk import (
     A, C_STEPS, H, M, N_AGENTS, N_BRANCHES, RADIUS, crossing_case, disk_prob_quad, ego_sequences,
     random_prediction, union_prob_raycast,
@@ -234,19 +235,7 @@ def test_polar_tables_match_exact_union_reference_and_chain():
                                                                       pred.chol[j, b, : H * C_STEPS], nodes[j, b], RADIUS,
                                                                       decision_clocks=C_STEPS)[0])
                       for b in range(N_BRANCHES) if pred.valid[j, b])
-
-            def execution_risk(d, code):
-                r = float(table.step_risk[j, p, d, code])
-                if d == H - 1:
-                    return r
-                children = [code * M + m for m in range(M)]
-                mass = np.array([float(table.prefix_surv_prob[j, p, d + 1, ch]) for ch in children])
-                if mass.sum() == 0:
-                    return r
-                return r + (1 - r) * sum(w / mass.sum() * execution_risk(d + 1, ch) for w, ch in zip(mass, children))
-
-            root_mass = np.asarray(table.prefix_prob[j, 0, :M])
-            chained = sum(w * execution_risk(0, g) for g, w in enumerate(root_mass))
+            chained = chained_execution_risk(table, j, p, M)
             np.testing.assert_allclose(chained, mix, atol=2e-5)
     # Error estimates are finite, non-negative, and zero where there is no mass.
     assert np.all(np.isfinite(table.step_risk_se)) and np.all(np.asarray(table.step_risk_se) >= 0)
