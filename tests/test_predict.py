@@ -8,7 +8,7 @@ import pytest
 from jaxrisk.intent import filter as flt
 from jaxrisk.intent import predict as pr
 from jaxrisk.intent import tubes
-from jaxrisk.intent.likelihood import likelihood_tables
+from jaxrisk.intent.likelihood import gaussian_logpdf, likelihood_tables
 
 from .conftest import clean_library
 
@@ -182,9 +182,7 @@ def _loss(mean, cov_factor, disp_cov, lib, window, future, cov_mode):
     _, pred = pr.recognize(model, None, window, horizon=6, eps=1e-3, max_branches=8,
                            cov_mode=cov_mode)
     r = future[None] - pred.mean                                   # (S, h, 2)
-    z = jax.scipy.linalg.solve_triangular(pred.chol, r[..., None], lower=True)[..., 0]
-    logdet = jnp.sum(jnp.log(jnp.diagonal(pred.chol, axis1=-2, axis2=-1)), -1)
-    logpdf = -0.5 * jnp.sum(z * z, -1) - logdet - jnp.log(2 * jnp.pi)
+    logpdf = gaussian_logpdf(r, pred.chol)
     logp = jnp.where(pred.valid[:, None], jnp.log(jnp.maximum(pred.prob, 1e-300))[:, None]
                      + logpdf, -jnp.inf)
     return -jnp.sum(jax.nn.logsumexp(logp, axis=0))

@@ -56,6 +56,7 @@ evaluation, kept as the readable specification and for tests.
 from __future__ import annotations
 
 import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -86,6 +87,20 @@ class LikelihoodTables:
     @property
     def window(self) -> int:
         return self.coef.shape[0]
+
+
+def gaussian_logpdf(resid, chol):
+    """log N(resid | 0, chol chol^T) of 2-D residuals: resid (..., 2), chol (..., 2, 2) the
+    lower Cholesky factor of the covariance (m^2), same leading axes -> (...,) float.
+
+    The one Gaussian log-density of the package: the NLL of ``intent.json`` and of the
+    evaluations (:func:`jaxrisk.intent.metrics.pair_metrics`), the refinement's future term
+    and the reference likelihood all use it. Computed as -|z|^2 / 2 - sum log diag(chol)
+    - log 2 pi with z = chol^-1 resid (a triangular solve).
+    """
+    z = jax.scipy.linalg.solve_triangular(chol, resid[..., None], lower=True)[..., 0]
+    logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1)
+    return -0.5 * jnp.sum(z * z, -1) - logdet - jnp.log(2.0 * jnp.pi)
 
 
 def inv_logdet_2x2(cov):
@@ -191,10 +206,7 @@ def window_loglik_reference(lib: TubeLibrary, window, short_rule: str = "extrapo
     window = jnp.asarray(window, lib.mean.dtype)
     mu_k, cov_k, usable = aligned_gaussians(lib, window.shape[0], short_rule, cov_source)
     shifted = window[None, None] - window[-1] + lib.mean[:, :, None, :]     # (M, L, w, 2)
-    r = shifted - mu_k
-    sol = jnp.linalg.solve(cov_k, r[..., None])[..., 0]
-    logdet = jnp.linalg.slogdet(cov_k)[1]
-    ll = jnp.sum(-0.5 * jnp.sum(r * sol, -1) - 0.5 * logdet - _LOG_2PI, axis=-1)
+    ll = jnp.sum(gaussian_logpdf(shifted - mu_k, jnp.linalg.cholesky(cov_k)), axis=-1)
     return jnp.where(usable, ll, -jnp.inf)
 
 

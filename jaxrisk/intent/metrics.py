@@ -19,6 +19,7 @@ from jax.scipy.special import logsumexp
 
 from . import predict as pr
 from .filter import IntentModel, window_posterior
+from .likelihood import gaussian_logpdf
 from .windows import Windows
 
 EVAL_CHUNK = 256
@@ -36,9 +37,7 @@ def pair_metrics(pred: pr.Prediction, window, future, key, k_samples: int):
     samples = pr.sample_trajectories(key, pred, k_samples)
     err_samples = jnp.linalg.norm(samples - future, axis=-1)
     resid = future[None] - pred.mean                                       # (S, h, 2)
-    z = jax.scipy.linalg.solve_triangular(pred.chol, resid[..., None], lower=True)[..., 0]
-    logdet = jnp.sum(jnp.log(jnp.diagonal(pred.chol, axis1=-2, axis2=-1)), -1)
-    logpdf = -0.5 * jnp.sum(z * z, -1) - logdet - jnp.log(2.0 * jnp.pi)
+    logpdf = gaussian_logpdf(resid, pred.chol)
     logw = jnp.where(weight > 0, jnp.log(jnp.where(weight > 0, weight, 1.0)), -jnp.inf)
     nll = -jax.nn.logsumexp(logw[:, None] + logpdf, axis=0)
     velocity = window[-1] - window[-2]

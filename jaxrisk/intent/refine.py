@@ -65,7 +65,7 @@ from jax.scipy.special import logsumexp
 from . import predict as pr
 from .filter import (WINDOW_SCHEMES, IntentModel, Transitions, make_intent_model, temper_model,
                      window_posterior)
-from .likelihood import likelihood_tables
+from .likelihood import gaussian_logpdf, likelihood_tables
 from .tubes import TubeLibrary, validate_library
 from .windows import Windows
 
@@ -74,7 +74,6 @@ OPTIMIZERS = {"adam": optax.adam, "adamw": optax.adamw, "sgd": optax.sgd,
 # The fitted covariance minus the floor is singular at clock 0 (every demonstration starts at
 # the origin); its Cholesky factor starts from this fraction of the floor instead of 0.
 _JITTER_FRACTION = 1e-4
-_LOG_2PI = float(np.log(2.0 * np.pi))
 _VAL_CHUNK = 256
 """Validation windows per batch of the validation objective."""
 
@@ -222,21 +221,13 @@ def combine(s: ObjectiveSums):
     return man + fut, man, fut
 
 
-def _gauss_logpdf(resid, chol):
-    """log N(resid | 0, chol chol^T) for lower-triangular 2x2 chol (..., 2, 2)."""
-    l11, l21, l22 = chol[..., 0, 0], chol[..., 1, 0], chol[..., 1, 1]
-    z0 = resid[..., 0] / l11
-    z1 = (resid[..., 1] - l21 * z0) / l22
-    return -0.5 * (z0 * z0 + z1 * z1) - jnp.log(l11 * l22) - _LOG_2PI
-
-
 def _window_terms(model: IntentModel, fut: pr.FutureTables, obs, label, future, mask,
                   scheme: str):
     log_post = window_posterior(model, obs, scheme)
     maneuver_nll = -logsumexp(log_post[label])
     motion = pr.cruise_motion(model.lib, obs, fut.disp.shape[2])
     resid = future[None, None] - (obs[-1] + (fut.disp + motion))                     # (M, L, h, 2)
-    mix = logsumexp(log_post[..., None] + _gauss_logpdf(resid, fut.chol), axis=(0, 1))
+    mix = logsumexp(log_post[..., None] + gaussian_logpdf(resid, fut.chol), axis=(0, 1))
     count = jnp.sum(mask)
     future_nll = -jnp.sum(jnp.where(mask, mix, 0.0)) / jnp.maximum(count, 1)
     return maneuver_nll, future_nll, count > 0
