@@ -8,7 +8,7 @@ import pytest
 from jaxrisk.intent import filter as flt
 from jaxrisk.intent import predict as pr
 from jaxrisk.intent import tubes
-from jaxrisk.intent.likelihood import likelihood_tables
+from jaxrisk.intent.likelihood import gaussian_logpdf, likelihood_tables
 
 from .conftest import clean_library
 
@@ -105,11 +105,11 @@ def test_validate_names_the_broken_invariant(lib, model):
     pred = predict(model, log_post, np.zeros((1, 2), np.float32), horizon=3, eps=0.0, max_branches=8)
     pred.validate()
     broken = {
-        "shape": pred._replace(mean=pred.mean[:, :2]),
-        "sum to 1": pred._replace(pruned_mass=pred.pruned_mass + 0.1),
-        "padding": pred._replace(prob=pred.prob.at[-1].set(0.01), valid=pred.valid.at[-1].set(False)),
-        "lower triangular": pred._replace(chol=pred.chol.at[0, 0, 0, 1].set(0.3)),
-        "not finite": pred._replace(mean=pred.mean.at[0, 0, 0].set(np.nan)),
+        "shape": pred.replace(mean=pred.mean[:, :2]),
+        "sum to 1": pred.replace(pruned_mass=pred.pruned_mass + 0.1),
+        "padding": pred.replace(prob=pred.prob.at[-1].set(0.01), valid=pred.valid.at[-1].set(False)),
+        "lower triangular": pred.replace(chol=pred.chol.at[0, 0, 0, 1].set(0.3)),
+        "not finite": pred.replace(mean=pred.mean.at[0, 0, 0].set(np.nan)),
     }
     for expected, bad in broken.items():
         with pytest.raises(ValueError, match=expected):
@@ -182,9 +182,7 @@ def _loss(mean, cov_factor, disp_cov, lib, window, future, cov_mode):
     _, pred = pr.recognize(model, None, window, horizon=6, eps=1e-3, max_branches=8,
                            cov_mode=cov_mode)
     r = future[None] - pred.mean                                   # (S, h, 2)
-    z = jax.scipy.linalg.solve_triangular(pred.chol, r[..., None], lower=True)[..., 0]
-    logdet = jnp.sum(jnp.log(jnp.diagonal(pred.chol, axis1=-2, axis2=-1)), -1)
-    logpdf = -0.5 * jnp.sum(z * z, -1) - logdet - jnp.log(2 * jnp.pi)
+    logpdf = gaussian_logpdf(r, pred.chol)
     logp = jnp.where(pred.valid[:, None], jnp.log(jnp.maximum(pred.prob, 1e-300))[:, None]
                      + logpdf, -jnp.inf)
     return -jnp.sum(jax.nn.logsumexp(logp, axis=0))

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import jax
@@ -130,9 +131,9 @@ def test_near_collision_detection(left_turn_cfg):
         start_y = float(state.route[1, 1])
         s = start_y - agent_xy[1]
         lateral = agent_xy[0] - float(state.route[1, 0])  # heading south, so left is +x
-        return state.replace(kin=state.kin._replace(s=state.kin.s.at[1].set(s), d=state.kin.d.at[1].set(lateral),
+        return state.replace(kin=state.kin.replace(s=state.kin.s.at[1].set(s), d=state.kin.d.at[1].set(lateral),
                                                     v=state.kin.v.at[1].set(0.0)),
-                             style=state.style._replace(desired_speed=state.style.desired_speed.at[1].set(0.0)))
+                             style=state.style.replace(desired_speed=state.style.desired_speed.at[1].set(0.0)))
 
     close = place((ego[0], ego[1] + d_s - 0.5))
     assert abs(float(sc.ego_agent_distance(close)[0]) - (d_s - 0.5)) < 1e-3
@@ -184,10 +185,10 @@ def _lane_scene(cfg, agent_s, agent_v, ttc, gap=1.0, onset=0.0, latest=50.0):
     sc = Scenario(cfg)
     state = sc.reset(jax.random.PRNGKey(0), maneuver=jnp.array([0, 0, drivers.CHANGE_RIGHT], jnp.int32))
     w = cfg.world.lane_width_m
-    kin = state.kin._replace(s=state.kin.s.at[0].set(0.0).at[3].set(agent_s),
+    kin = state.kin.replace(s=state.kin.s.at[0].set(0.0).at[3].set(agent_s),
                              v=state.kin.v.at[0].set(14.0).at[3].set(agent_v),
                              d=state.kin.d.at[0].set(0.0).at[3].set(w))
-    style = state.style._replace(desired_speed=state.style.desired_speed.at[3].set(agent_v),
+    style = state.style.replace(desired_speed=state.style.desired_speed.at[3].set(agent_v),
                                  onset_s=state.style.onset_s.at[3].set(onset),
                                  latest_s=state.style.latest_s.at[3].set(latest),
                                  accepted_gap_m=state.style.accepted_gap_m.at[3].set(gap),
@@ -252,7 +253,7 @@ def _gap_accepted_reference(s, v, d, mask, target, acc_gap, acc_ttc, lane_w, len
 
 def test_gap_accepted_matches_brute_force():
     rng = np.random.default_rng(0)
-    fields = {f: np.zeros(5, np.float32) for f in drivers.DriverStyle._fields}
+    fields = {f.name: np.zeros(5, np.float32) for f in dataclasses.fields(drivers.DriverStyle)}
     for _ in range(30):
         s = rng.uniform(-30, 30, 5).astype(np.float32)
         v = rng.uniform(5, 15, 5).astype(np.float32)
@@ -304,7 +305,7 @@ def test_keep_lane_ignores_a_cut_in_until_it_is_inside_the_lane(lane_change_cfg)
     mask = jnp.array([True, False, False, True])
     gap, _ = sc.ego_leader(kin, 0.0, mask)
     assert float(gap) >= 1e3  # still mostly in its own lane: not followed
-    gap, v_lead = sc.ego_leader(kin._replace(d=kin.d.at[3].set(0.45 * w)), 0.0, mask)
+    gap, v_lead = sc.ego_leader(kin.replace(d=kin.d.at[3].set(0.45 * w)), 0.0, mask)
     np.testing.assert_allclose([float(gap), float(v_lead)], [15.0 - lane_change_cfg.world.vehicle_length_m, 9.0])
 
 
