@@ -212,3 +212,21 @@ def test_oracle_plans_on_each_agents_true_maneuver(left_turn_cfg, lt_model):
     np.testing.assert_allclose(probs.max(axis=-1), 1.0, atol=1e-6)
     np.testing.assert_array_equal(probs.argmax(axis=-1), truth)
     assert len(set(log.agent_maneuver[:, 0])) == 2  # both maneuvers occur in these trials
+
+
+def test_risk_sweep_reuses_table1_rows(tmp_path, sweep_dir, left_turn_cfg, lt_model):
+    """reproduce's Fig. 5 resumes past the rows Table 1 ran: the same trials, not run again."""
+    from jaxrisk.experiments.reproduce import _reuse_rows
+    from jaxrisk.experiments.sweep import run_risk_sweep
+
+    out, results = sweep_dir
+    row = PlannerSpec("ours", 0.01).row
+    _reuse_rows(out, tmp_path, [row, PlannerSpec("ours", 0.5).row])
+    copied = sorted(p.name for p in (tmp_path / "chunks").iterdir())
+    assert copied == [row]  # only what the source holds
+    before = {p.name: p.read_bytes() for p in (tmp_path / "chunks" / row).iterdir()}
+    sweep = run_risk_sweep(left_turn_cfg, lt_model, [0.01], trials=TRIALS, seed=3, out_dir=tmp_path, chunk=3,
+                           resume=True)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "chunks" / row).iterdir()} == before
+    strip = lambda r: {k: v for k, v in r.to_json().items() if k != "planning_time_ms"}
+    assert strip(sweep.rows[0]) == strip(next(r for r in results.rows if r.risk_bound == 0.01))

@@ -99,6 +99,16 @@ def _table1_specs(name: str):
     return [PlannerSpec(p, b) for p, b in PAPER_TABLE1[name]]
 
 
+def _reuse_rows(src: Path, dst: Path, rows: list[str]) -> None:
+    """Copy the chunks of ``rows`` that the sweep in ``src`` already ran (the same config, model,
+    seed, trial count and chunk size: the same trials, bit for bit) into the sweep in ``dst``,
+    which then resumes past them; rows ``dst`` holds already are left alone."""
+    for row in rows:
+        have, want = src / "chunks" / row, dst / "chunks" / row
+        if have.is_dir() and not want.exists():
+            shutil.copytree(have, want)
+
+
 def _step(title: str):
     print(f"== {title}", flush=True)
     return time.perf_counter()
@@ -169,6 +179,7 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
 
         t0 = _step(f"{name}: risk-bound sweep (Fig. 5)")
         sweep_dir, bounds = RISK_SWEEPS[name]
+        _reuse_rows(out / name, out / sweep_dir, [PlannerSpec("ours", b).row for b in bounds])
         run_risk_sweep(cfg, model, list(bounds), trials=n, seed=cfg.experiment.seed, out_dir=out / sweep_dir,
                        resume=True, backend=backend)
         shutil.copyfile(out / sweep_dir / "risk_sweep.png", figures_dir / f"{sweep_dir}.png")
