@@ -225,10 +225,17 @@ def test_cautious_driver_waits_until_the_ego_has_passed(lane_change_cfg):
     assert not bool(end.collided)
 
 
-def test_driver_whose_gap_never_comes_goes_at_its_latest_time(lane_change_cfg):
+def test_driver_whose_gap_never_comes_takes_the_forced_merge_gap_at_its_latest_time(lane_change_cfg):
+    g = lane_change_cfg.lane_change
+    # Time to contact 3.1 s: above the boldest driver's 1.5 s, so accepted once latest_s is reached.
     sc, state = _lane_scene(lane_change_cfg, agent_s=20.0, agent_v=9.0, ttc=50.0, gap=500.0, latest=1.0)
     start, _ = _start_time(sc, state, 8)
     assert start == pytest.approx(1.0, abs=1e-5)
+    # The ego beside the agent (bumper gap < 0): not even a forced merge starts into it.
+    sc, state = _lane_scene(lane_change_cfg, agent_s=2.0, agent_v=14.0, ttc=50.0, gap=500.0, latest=0.0)
+    start, _ = _start_time(sc, state, 5)
+    assert start > 1e8
+    assert g.accepted_ttc_s.lo == 1.5 and g.accepted_gap_m.lo == 1.0
 
 
 def test_no_move_before_onset(lane_change_cfg):
@@ -264,7 +271,7 @@ def test_gap_accepted_matches_brute_force():
                       accepted_ttc_s=rng.uniform(1, 6, 5).astype(np.float32))
         style = drivers.DriverStyle(**{k: jnp.asarray(x) for k, x in fields.items()})
         got = drivers.gap_accepted(jnp.asarray(s), jnp.asarray(v), jnp.asarray(d), jnp.asarray(mask),
-                                   jnp.asarray(target), style, 3.5, 4.5)
+                                   jnp.asarray(target), style.accepted_gap_m, style.accepted_ttc_s, 3.5, 4.5)
         want = _gap_accepted_reference(s, v, d, mask, target, fields["accepted_gap_m"], fields["accepted_ttc_s"],
                                        3.5, 4.5)
         np.testing.assert_array_equal(np.asarray(got), want)

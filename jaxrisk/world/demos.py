@@ -56,16 +56,33 @@ class Demonstrations(NamedTuple):
                              maneuver=self.maneuver[idx], seeds=self.seeds[idx])
 
 
-def _demo_slot(cfg: ScenarioConfig, maneuver: int) -> int:
-    """Agent slot whose lane admits ``maneuver`` (lane change); the only agent otherwise."""
+def _demo_slots(cfg: ScenarioConfig, maneuver: int) -> tuple[int, ...]:
+    """Agent slots whose lane admits ``maneuver``: demonstration n of it is driven by slot
+    ``slots[n % len(slots)]``, so a maneuver's tubes see every traffic context the scenario
+    puts it in (a lane-change agent behind the ego cruises differently from one ahead of it),
+    not one slot's. The left turn has one agent."""
     if cfg.kind == "left_turn":
-        return 0
+        return (0,)
     g = cfg.lane_change
-    for k, lane in enumerate(g.agent_lanes[: cfg.agents.max_count]):
-        target = lane + {drivers.KEEP_LANE: 0, drivers.CHANGE_LEFT: 1, drivers.CHANGE_RIGHT: -1}[maneuver]
-        if 0 <= target < g.num_lanes:
-            return k
-    raise ValueError(f"no agent lane in {cfg.name} admits maneuver {cfg.agents.maneuvers[maneuver]}")
+    slots = tuple(k for k, lane in enumerate(g.agent_lanes[: cfg.agents.count])
+                  if 0 <= lane + {drivers.KEEP_LANE: 0, drivers.CHANGE_LEFT: 1, drivers.CHANGE_RIGHT: -1}[maneuver]
+                  < g.num_lanes)
+    if not slots:
+        raise ValueError(f"no agent lane in {cfg.name} admits maneuver {cfg.agents.maneuvers[maneuver]}")
+    return slots
+
+
+def _rollouts(cfg: ScenarioConfig, maneuver: int, keys, steps: int):
+    """(history, positions, length) of :func:`_rollout_fn` for every key, key n driven by its slot
+    (:func:`_demo_slots`), in the order of ``keys``."""
+    slots = _demo_slots(cfg, maneuver)
+    if len(slots) == 1:
+        return _cached_rollout_fn(cfg, maneuver, slots[0], steps)(keys)
+    idx = np.arange(keys.shape[0])
+    parts = [(idx[k::len(slots)], _cached_rollout_fn(cfg, maneuver, slot, steps)(keys[k::len(slots)]))
+             for k, slot in enumerate(slots)]
+    order = np.argsort(np.concatenate([i for i, _ in parts]))
+    return tuple(np.concatenate([np.asarray(out[f]) for _, out in parts])[order] for f in range(3))
 
 
 def _rollout_fn(sc: Scenario, maneuver: int, slot: int, steps: int):
@@ -122,7 +139,8 @@ def _keys(seed: int, m: int, per_maneuver: int):
 def generate_demonstrations(cfg: ScenarioConfig, seed: int, per_maneuver: int) -> Demonstrations:
     """``per_maneuver`` demonstrations of each agent maneuver, new driver styles each.
 
-    Demonstration n of maneuver m uses ``fold_in(fold_in(PRNGKey(seed), m), n)``.
+    Demonstration n of maneuver m uses ``fold_in(fold_in(PRNGKey(seed), m), n)`` and is driven
+    by the n-th admissible agent slot in turn (:func:`_demo_slots`).
     """
     return demonstration_rollouts(cfg, seed, per_maneuver, 0)[0]
 
@@ -137,7 +155,7 @@ def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, ex
     sc = Scenario(cfg)
     hist_all, pos_all, len_all, man_all, seed_all = [], [], [], [], []
     for m in range(len(cfg.agents.maneuvers)):
-        hist, pos, length = _cached_rollout_fn(cfg, m, _demo_slot(cfg, m), sc.max_steps)(_keys(seed, m, per_maneuver))
+        hist, pos, length = _rollouts(cfg, m, _keys(seed, m, per_maneuver), sc.max_steps)
         hist_all.append(np.asarray(hist, np.float32))
         pos_all.append(np.asarray(pos, np.float32))
         len_all.append(np.asarray(length, np.int32))
@@ -155,8 +173,8 @@ def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, ex
         return demos, None
     steps = t_max + extra_steps
     if steps > sc.max_steps:  # continue past the world's time limit: roll out again, longer
-        pos = np.concatenate([np.asarray(_cached_rollout_fn(cfg, m, _demo_slot(cfg, m), steps)(
-            _keys(seed, m, per_maneuver))[1], np.float32) for m in range(len(cfg.agents.maneuvers))])
+        pos = np.concatenate([np.asarray(_rollouts(cfg, m, _keys(seed, m, per_maneuver), steps)[1], np.float32)
+                              for m in range(len(cfg.agents.maneuvers))])
     tracks = np.concatenate([np.concatenate(hist_all)[:, :-1], pos[:, :steps]], axis=1)
     return demos, tracks
 

@@ -32,7 +32,8 @@ class DriverStyle:
     headway_s: car-following time headway (s).
     hesitate: 1.0 if a forward driver brakes briefly mid-way, else 0.0.
     hes_start_s, hes_duration_s, hes_decel: that brief braking.
-    latest_s: lane change: the lateral move starts at this time if no gap was accepted before.
+    latest_s: lane change: from this time the driver also accepts the forced-merge gap (the
+      population's smallest critical gap and time to contact, ``lane_change_start``).
     accepted_gap_m: lane change: smallest bumper gap to a vehicle in the target lane accepted (m).
     accepted_ttc_s: lane change: smallest time to contact with a closing vehicle in the target
       lane accepted (s).
@@ -128,13 +129,13 @@ def left_turn_agent_accel(t, s, v, stopped_s, maneuver, style: DriverStyle, max_
     return jnp.where(is_forward, forward, slow), waiting & ~is_forward
 
 
-def gap_accepted(s, v, d, mask, lane_target, style: DriverStyle, lane_width, vehicle_length):
+def gap_accepted(s, v, d, mask, lane_target, min_gap_m, min_ttc_s, lane_width, vehicle_length):
     """(V,) bool: vehicle i accepts the gap in the lane it would enter (centre ``lane_target[i]``).
 
     Every other active vehicle j whose centre is in that lane (within half a lane width) must
-    leave a bumper gap of at least ``accepted_gap_m[i]`` and, when closing (j behind and faster,
-    or ahead and slower), a time to contact of at least ``accepted_ttc_s[i]``: the lead and lag
-    gap acceptance of microscopic lane-change models (e.g. Ahmed et al. 1996, MITSIM), with the
+    leave a bumper gap of at least ``min_gap_m[i]`` and, when closing (j behind and faster, or
+    ahead and slower), a time to contact of at least ``min_ttc_s[i]``: the lead and lag gap
+    acceptance of microscopic lane-change models (e.g. Ahmed et al. 1996, MITSIM), with the
     critical gap drawn per driver so that aggressive drivers cut in ahead of a closing car.
     All vehicles share one road axis (s); a vehicle beside i (|s_j - s_i| < length) leaves a
     negative gap and is never accepted.
@@ -143,20 +144,21 @@ def gap_accepted(s, v, d, mask, lane_target, style: DriverStyle, lane_width, veh
     behind = ds <= 0
     gap = jnp.abs(ds) - vehicle_length
     closing = jnp.where(behind, v[None, :] - v[:, None], v[:, None] - v[None, :])
-    ok = (gap >= style.accepted_gap_m[:, None]) & (
-        (closing <= 0) | (gap >= style.accepted_ttc_s[:, None] * closing))
+    ok = (gap >= min_gap_m[:, None]) & ((closing <= 0) | (gap >= min_ttc_s[:, None] * closing))
     idx = jnp.arange(s.shape[0])
     relevant = (jnp.abs(d[None, :] - lane_target[:, None]) < 0.5 * lane_width) & mask[None, :] & (
         idx[None, :] != idx[:, None])
     return jnp.all(~relevant | ok, axis=1)
 
 
-def lane_change_start(t, lc_start_s, accepted, style: DriverStyle, not_started=1e9):
+def lane_change_start(t, lc_start_s, accepted, forced_accepted, style: DriverStyle, not_started=1e9):
     """(V,) start time of each driver's lateral move after this control period's decision: the
-    first t at which (t >= onset_s and the gap is accepted) or t >= latest_s; ``not_started``
-    until then. Every driver decides (a keep_lane driver's move has zero width), so the
-    demonstrations of every maneuver share one timing distribution."""
-    start_now = ((t >= style.onset_s) & accepted) | (t >= style.latest_s)
+    first t with t >= onset_s and its own gap ``accepted``, or t >= latest_s and the forced-merge
+    gap ``forced_accepted`` (the population's most aggressive critical gap: a driver who has
+    waited long enough takes what the boldest driver takes, but never a space that a vehicle
+    beside it occupies); ``not_started`` until then. Every driver decides (a keep_lane driver's
+    move has zero width), so the demonstrations of every maneuver share one timing distribution."""
+    start_now = ((t >= style.onset_s) & accepted) | ((t >= style.latest_s) & forced_accepted)
     return jnp.where(lc_start_s < not_started, lc_start_s, jnp.where(start_now, t, not_started))
 
 

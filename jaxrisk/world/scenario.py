@@ -273,9 +273,12 @@ class Scenario:
         """(V,) ``lc_start_s`` after this control period's gap-acceptance decisions."""
         if self.kind == "left_turn":
             return state.lc_start_s
-        accepted = drivers.gap_accepted(state.kin.s, state.kin.v, state.kin.d, state.mask, state.lane_target,
-                                        state.style, self.lane_width, self.cfg.world.vehicle_length_m)
-        return drivers.lane_change_start(state.t, state.lc_start_s, accepted, state.style, NOT_STARTED)
+        g, k, st = self.cfg.lane_change, state.kin, state.style
+        accept = lambda gap, ttc: drivers.gap_accepted(k.s, k.v, k.d, state.mask, state.lane_target, gap, ttc,
+                                                       self.lane_width, self.cfg.world.vehicle_length_m)
+        forced = accept(jnp.full_like(k.s, g.accepted_gap_m.lo), jnp.full_like(k.s, g.accepted_ttc_s.lo))
+        return drivers.lane_change_start(state.t, state.lc_start_s, accept(st.accepted_gap_m, st.accepted_ttc_s),
+                                         forced, st, NOT_STARTED)
 
     def ego_leader(self, kin: Kinematics, lane_target, mask):
         """(gap, speed) of the vehicle the ego's car following reacts to: the nearest one ahead
