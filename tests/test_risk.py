@@ -80,19 +80,25 @@ def union_prob_raycast(ego, mean, chol, radius, num_angles=4096):
             r1, r2 = (-qb - np.sqrt(disc)) / (2 * qa), (-qb + np.sqrt(disc)) / (2 * qa)
             if r2 > 0:
                 intervals.append((max(r1, 0.0), r2))
-        intervals.sort()
-        mass, cur = 0.0, None
-        for lo, hi in intervals:
-            if cur is None or lo > cur[1]:
-                if cur is not None:
-                    mass += np.exp(-cur[0] ** 2 / 2) - np.exp(-cur[1] ** 2 / 2)
-                cur = [lo, hi]
-            else:
-                cur[1] = max(cur[1], hi)
-        if cur is not None:
-            mass += np.exp(-cur[0] ** 2 / 2) - np.exp(-cur[1] ** 2 / 2)
-        total += mass
+        total += sorted_union_measure(intervals)
     return total / num_angles
+
+
+def sorted_union_measure(intervals):
+    """Rayleigh measure of the union of radial intervals [lo, hi] (empty ones ignored): the
+    intervals are merged in sorted order and each merged piece contributes
+    exp(-lo^2 / 2) - exp(-hi^2 / 2)."""
+    mass, cur = 0.0, None
+    for lo, hi in sorted(i for i in intervals if i[1] > i[0]):
+        if cur is None or lo > cur[1]:
+            if cur is not None:
+                mass += np.exp(-cur[0] ** 2 / 2) - np.exp(-cur[1] ** 2 / 2)
+            cur = [lo, hi]
+        else:
+            cur[1] = max(cur[1], hi)
+    if cur is not None:
+        mass += np.exp(-cur[0] ** 2 / 2) - np.exp(-cur[1] ** 2 / 2)
+    return mass
 
 
 def numpy_path_hits(ego, mean, chol, z, radius):

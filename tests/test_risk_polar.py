@@ -21,7 +21,7 @@ from jaxrisk.risk.tables import estimator_nodes, risk_tables
 from .conftest import chained_execution_risk
 from .test_risk import (
     A, C_STEPS, H, M, N_AGENTS, N_BRANCHES, RADIUS, crossing_case, disk_prob_quad, ego_sequences,
-    random_prediction, union_prob_raycast,
+    random_prediction, sorted_union_measure, union_prob_raycast,
 )
 
 branch_risk_jit = jax.jit(polar.branch_risk, static_argnames="decision_clocks")
@@ -55,20 +55,6 @@ def union_prob_raycast_dir(ego, mean, chol, radius, u):
         if r2 > 0:
             intervals.append((max(r1, 0.0), min(r2, polar.R_MAX)))
     return sorted_union_measure(intervals)
-
-
-def sorted_union_measure(intervals):
-    mass, cur = 0.0, None
-    for lo, hi in sorted(i for i in intervals if i[1] > i[0]):
-        if cur is None or lo > cur[1]:
-            if cur is not None:
-                mass += np.exp(-cur[0] ** 2 / 2) - np.exp(-cur[1] ** 2 / 2)
-            cur = [lo, hi]
-        else:
-            cur[1] = max(cur[1], hi)
-    if cur is not None:
-        mass += np.exp(-cur[0] ** 2 / 2) - np.exp(-cur[1] ** 2 / 2)
-    return mass
 
 
 # ---------------------------------------------------------------- single branch
