@@ -41,7 +41,7 @@ from .planners import PlannerSpec
 from .profile import run_profile
 from .refine_report import run_refine_report
 from .sweep import load_row, run_risk_sweep, run_sweep
-from .world_check import classify_near_collisions, format_calibration, lane_change_calibration
+from .world_check import format_calibration, lane_change_calibration, near_collisions_by_row
 
 CONFIGS = ("left_turn", "lane_change")
 """The shipped configs the reproduction runs (``jaxrisk.config.load_config`` takes names)."""
@@ -156,8 +156,7 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
         plot_trial(cfg, data, 0, ours.label, figures_dir / f"trial_{name}.png")
         if cfg.kind == "lane_change":
             check = {"calibration": lane_change_calibration(cfg, demos),
-                     "near_collisions": {s.row: classify_near_collisions(cfg, load_row(out / name / "chunks" / s.row))
-                                         for s in specs}}
+                     "near_collisions": near_collisions_by_row(cfg, out / name, specs)}
             (out / name / "world_check.json").write_text(json.dumps(check, indent=2))
         timings[f"{name}_table1"] = time.perf_counter() - t0
 

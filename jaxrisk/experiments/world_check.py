@@ -20,16 +20,21 @@
 
 from __future__ import annotations
 
+import json
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
 
 from ..config import ScenarioConfig
 from ..data import gps_lane_changes as gps
-from ..world.demos import Demonstrations
+from ..intent.from_config import fit_library, intent_model
+from ..world.demos import Demonstrations, generate_demonstrations
 from ..world.drivers import KEEP_LANE
+from .planners import PlannerSpec
 from .results import TrialRecords
+from .sweep import load_row, run_sweep
 
 CHANGING_M = 0.3
 """Lateral distance (m) from the start lane (agent) or from a lane centre (ego) that counts as
@@ -134,6 +139,12 @@ def classify_near_collisions(cfg: ScenarioConfig, rec: TrialRecords) -> dict:
     return dict(kinds.most_common())
 
 
+def near_collisions_by_row(cfg: ScenarioConfig, sweep_dir, specs) -> dict:
+    """{row: :func:`classify_near_collisions` of that row} for the rows of a sweep in ``sweep_dir``."""
+    return {spec.row: classify_near_collisions(cfg, load_row(Path(sweep_dir) / "chunks" / spec.row))
+            for spec in specs}
+
+
 def format_calibration(cal: dict) -> str:
     p = "/".join(f"p{q}" for q in cal["percentiles"])
     lines = [f"lane-change lateral move ({p}); minimum-jerk fits"]
@@ -156,14 +167,6 @@ def check_world(cfg: ScenarioConfig, trials: int, seed: int, out_dir, gps_root=N
     ``oracle`` and ``risky`` (at ``planner.risk_bound``, tubes fitted on the world's
     demonstrations) with their near collisions classified. Writes ``world_check.json`` (and the
     rows' sweep files) under ``out_dir``; returns its content."""
-    import json
-    from pathlib import Path
-
-    from ..intent.from_config import fit_library, intent_model
-    from ..world.demos import generate_demonstrations
-    from .planners import PlannerSpec
-    from .sweep import load_row, run_sweep
-
     if cfg.kind != "lane_change":
         raise ValueError(f"check-world checks a lane-change world, not {cfg.kind!r}")
     out_dir = Path(out_dir)
@@ -172,13 +175,11 @@ def check_world(cfg: ScenarioConfig, trials: int, seed: int, out_dir, gps_root=N
     specs = [PlannerSpec(name, cfg.planner.risk_bound) for name in VALIDATION_ROWS]
     res = run_sweep(cfg, model, specs, trials=trials, seed=seed, out_dir=out_dir / "validation", resume=True,
                     backend=backend)
+    kinds = near_collisions_by_row(cfg, out_dir / "validation", specs)
     result = {"config": cfg.name, "trials": trials, "seed": seed,
               "calibration": lane_change_calibration(cfg, demos, gps_root),
-              "validation": [{"planner": spec.row, "success_rate": row.success_rate,
-                              "success_ci95": row.success_ci95,
-                              "near_collisions": classify_near_collisions(
-                                  cfg, load_row(out_dir / "validation" / "chunks" / spec.row))}
-                             for spec, row in zip(specs, res.rows)]}
+              "validation": [{"planner": spec.row, "success_rate": row.success_rate, "success_ci95": row.success_ci95,
+                              "near_collisions": kinds[spec.row]} for spec, row in zip(specs, res.rows)]}
     (out_dir / "world_check.json").write_text(json.dumps(result, indent=2))
     return result
 
