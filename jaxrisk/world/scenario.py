@@ -298,7 +298,7 @@ class Scenario:
                 & (ahead < g.ego_slow_lookahead_m))
         return jnp.where(jnp.any(near), jnp.min(jnp.where(near, kin.v, FAR)), jnp.maximum(kin.v[0] - 2.0, 0.0))
 
-    def ego_controls(self, kin: Kinematics, lane_target, ego_action, leader_gap, leader_v, slow_speed=0.0):
+    def ego_controls(self, kin: Kinematics, lane_target, ego_action, leader_gap, leader_v, slow_speed):
         """Ego (accel, lateral speed) for a discrete action. All scalars. Lane change: every
         action cruises at ``ego_speed_mps`` with car following (``ego_leader``); ``slow_down``
         also brakes at most ``ego_comfort_decel_mps2`` toward ``slow_speed`` (and never speeds
