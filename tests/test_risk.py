@@ -70,18 +70,24 @@ def union_prob_raycast(ego, mean, chol, radius, num_angles=4096):
     offsets = np.asarray(mean, np.float64) - np.asarray(ego, np.float64)
     for theta in angles:
         u = np.array([np.cos(theta), np.sin(theta)])
-        intervals = []
-        for a, L in zip(offsets, np.asarray(chol, np.float64)):
-            b = L @ u
-            qa, qb, qc = b @ b, 2 * a @ b, a @ a - radius**2
-            disc = qb**2 - 4 * qa * qc
-            if disc <= 0:
-                continue
-            r1, r2 = (-qb - np.sqrt(disc)) / (2 * qa), (-qb + np.sqrt(disc)) / (2 * qa)
-            if r2 > 0:
-                intervals.append((max(r1, 0.0), r2))
-        total += sorted_union_measure(intervals)
+        total += sorted_union_measure(radial_intervals(offsets, chol, u, radius))
     return total / num_angles
+
+
+def radial_intervals(offsets, chol, u, radius, r_max=np.inf):
+    """The r-intervals [max(r1, 0), min(r2, r_max)] along direction u where
+    |offset_t + r chol_t u| < radius, one per step t with real roots and r2 > 0."""
+    intervals = []
+    for a, L in zip(np.asarray(offsets, np.float64), np.asarray(chol, np.float64)):
+        b = L @ u
+        qa, qb, qc = b @ b, 2 * a @ b, a @ a - radius**2
+        disc = qb**2 - 4 * qa * qc
+        if disc <= 0:
+            continue
+        r1, r2 = (-qb - np.sqrt(disc)) / (2 * qa), (-qb + np.sqrt(disc)) / (2 * qa)
+        if r2 > 0:
+            intervals.append((max(r1, 0.0), min(r2, r_max)))
+    return intervals
 
 
 def sorted_union_measure(intervals):

@@ -21,7 +21,7 @@ from jaxrisk.risk.tables import estimator_nodes, risk_tables
 from .conftest import chained_execution_risk
 from .test_risk import (
     A, C_STEPS, H, M, N_AGENTS, N_BRANCHES, RADIUS, crossing_case, disk_prob_quad, ego_sequences,
-    random_prediction, sorted_union_measure, union_prob_raycast,
+    radial_intervals, random_prediction, sorted_union_measure, union_prob_raycast,
 )
 
 branch_risk_jit = jax.jit(polar.branch_risk, static_argnames="decision_clocks")
@@ -44,17 +44,8 @@ def exact_per_ray(ego, mean, chol, radius, directions):
 
 
 def union_prob_raycast_dir(ego, mean, chol, radius, u):
-    intervals = []
-    for e, m, L in zip(np.asarray(ego, np.float64), np.asarray(mean, np.float64), np.asarray(chol, np.float64)):
-        a, b = m - e, L @ u
-        qa, qb, qc = b @ b, 2 * a @ b, a @ a - radius**2
-        disc = qb**2 - 4 * qa * qc
-        if disc <= 0:
-            continue
-        r1, r2 = (-qb - np.sqrt(disc)) / (2 * qa), (-qb + np.sqrt(disc)) / (2 * qa)
-        if r2 > 0:
-            intervals.append((max(r1, 0.0), min(r2, polar.R_MAX)))
-    return sorted_union_measure(intervals)
+    offsets = np.asarray(mean, np.float64) - np.asarray(ego, np.float64)
+    return sorted_union_measure(radial_intervals(offsets, chol, u, radius, polar.R_MAX))
 
 
 # ---------------------------------------------------------------- single branch
