@@ -2,7 +2,10 @@
 
 B trials x 3 agents, three maneuvers with tubes of L = 56 clocks (synthetic demonstrations,
 resampled), w = 10, S = 32 branches, h = 24 steps (4.8 s at 0.2 s). Reports the compile
-time (first call) apart from the median run time over repeats, for several B.
+time (first call) apart from the median run time over repeats, for several B, of the step
+the closed loop runs (the prediction in index form, ``predict.Branches``) and, for
+comparison, of the same step writing out every branch's means and Cholesky factors
+(``predict.recognize``, what the evaluation reads).
     python benchmarks/intent_step.py [--json PATH] [--scheme window|recursive|paper]
 """
 
@@ -35,12 +38,12 @@ def main():
                               tube_length=TUBE_LENGTH)
     model = flt.make_intent_model(lib, WINDOW, successors=["straight", "hold", "straight"])
 
-    def step(log_prior, windows):
-        run = lambda p, w: pr.recognize(model, p, w, args.scheme, horizon=HORIZON,
-                                        max_branches=BRANCHES)
-        return jax.vmap(jax.vmap(run))(log_prior, windows)
+    def branches(log_prior, window):
+        log_post = flt.filter_step(model, log_prior, window, args.scheme).log_post
+        return pr.predict_branches(model, log_post, window, horizon=HORIZON, max_branches=BRANCHES)
 
-    step = jax.jit(step)
+    dense = lambda p, w: pr.recognize(model, p, w, args.scheme, horizon=HORIZON, max_branches=BRANCHES)
+    steps = {name: jax.jit(jax.vmap(jax.vmap(f))) for name, f in (("branches", branches), ("dense", dense))}
     out = {"machine": machine(), "scheme": args.scheme, "window": WINDOW, "horizon": HORIZON,
            "branches": BRANCHES, "maneuvers": lib.num_maneuvers, "tube_length": TUBE_LENGTH,
            "agents": AGENTS, "by_trials": {}}
@@ -54,12 +57,15 @@ def main():
         idx = end[:, None] - WINDOW + jnp.arange(WINDOW)[None, :]
         windows = test_pos[pick[:, None], idx].reshape(trials, AGENTS, WINDOW, 2)
         prior = jnp.broadcast_to(flt.uniform_log_prior(lib), (trials, AGENTS) + lib.mask.shape)
-        first, median, _ = time_call(step, prior, windows, repeats=args.repeats)
-        out["by_trials"][str(trials)] = {"compile_s": first, "median_ms": median * 1e3}
-        print(f"B={trials:5d} x {AGENTS} agents: first call (compile + run) {first:.2f} s, "
-              f"median run {median * 1e3:.2f} ms")
-    out.update(compile_s=out["by_trials"]["1000"]["compile_s"],
-               median_ms=out["by_trials"]["1000"]["median_ms"], trials=1000)
+        row = out["by_trials"][str(trials)] = {}
+        for name, step in steps.items():
+            first, median, _ = time_call(step, prior, windows, repeats=args.repeats)
+            row[name] = {"compile_s": first, "median_ms": median * 1e3}
+            print(f"B={trials:5d} x {AGENTS} agents, {name:8s}: first call (compile + run) {first:.2f} s, "
+                  f"median run {median * 1e3:.2f} ms")
+    big = out["by_trials"]["1000"]
+    out.update(compile_s=big["branches"]["compile_s"], median_ms=big["branches"]["median_ms"],
+               dense_median_ms=big["dense"]["median_ms"], trials=1000)
     print(f"machine: {out['machine']}")
     write_json(args.json, out)
 

@@ -108,6 +108,7 @@ def real_cases(cfg, model, num_states, max_zeros, seed=0):
     seqs = jnp.asarray(np.array(np.meshgrid(*[np.arange(num_actions)] * horizon, indexing="ij")).reshape(horizon, -1).T)
     rollout = jax.jit(jax.vmap(lambda st, q: sc.ego_rollout(st, q, clocks)[0], in_axes=(None, 0)))
     reset, step = jax.jit(sc.reset), jax.jit(sc.step)
+    dense = jax.jit(jax.vmap(lambda b: b.dense(case.futures)))
     rng = np.random.default_rng(seed)
     radius = cfg.world.safety_distance_m
     cases, zeros, states = [], 0, []
@@ -117,9 +118,10 @@ def real_cases(cfg, model, num_states, max_zeros, seed=0):
             state = step(state, int(rng.choice(num_actions, p=[0.6, 0.2, 0.2])))
         if bool(state.done):
             continue
-        pred = jax.device_get(case.predict(state.history[1:]))
+        branches = case.predict(state.history[1:])
+        pred = jax.device_get(dense(branches))
         paths = np.asarray(rollout(state, seqs))  # (P, H*c, 2)
-        states.append((state, pred))
+        states.append((state, branches))
         for j in range(pred.prob.shape[0]):
             for s in np.flatnonzero(np.asarray(pred.valid[j])):
                 for d in range(horizon):

@@ -1,10 +1,13 @@
-"""Closed-loop throughput: N left-turn trials of planner 'ours' (Delta = 0.001), in chunks.
+"""Closed-loop throughput: N trials of one planner (default 'ours' at Delta = 0.001), in chunks.
 
 Compilation is excluded: one chunk of the same size runs first as a warm-up. Reports wall
-time, the host-side search time summed over the search worker processes, and the time the
-host waited for the batched JAX calls (search and risk tables overlap, see
-``jaxrisk.experiments.loop.TABLE_PIECE``, so the parts do not add up to the wall time).
-    python benchmarks/sweep.py [--trials 1000] [--chunk 250] [--json PATH]
+time, live trial-steps simulated per second of wall time (``trial_steps_per_s``: every control
+period of every trial still running), the host-side search time summed over the search worker
+processes, and the time the host waited for the batched JAX calls (search and risk tables
+overlap, see ``jaxrisk.experiments.loop.TABLE_PIECE``, so the parts do not add up to the wall
+time). ``benchmarks/step_profile.py`` splits a step's time by stage.
+    python benchmarks/sweep.py [--config configs/left_turn.toml] [--planner ours] [--risk-bound 0.001]
+        [--trials 1000] [--chunk 250] [--json PATH]
 """
 
 import argparse
@@ -26,17 +29,19 @@ ROOT = Path(__file__).resolve().parents[1]
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default=str(ROOT / "configs" / "left_turn.toml"))
+    ap.add_argument("--planner", default="ours")
+    ap.add_argument("--risk-bound", type=float, default=0.001)
     ap.add_argument("--trials", type=int, default=1000)
     ap.add_argument("--chunk", type=int, default=250)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     cfg = load_config(args.config)
-    loop = ClosedLoop(cfg, intent_model(cfg, library_for(cfg)), PlannerSpec("ours", cfg.planner.risk_bound))
+    loop = ClosedLoop(cfg, intent_model(cfg, library_for(cfg)), PlannerSpec(args.planner, args.risk_bound))
     t0 = time.perf_counter()
     loop.run(trial_keys(10**6, 0, args.chunk))  # warm-up: compiles for this chunk size
     compile_s = time.perf_counter() - t0
     wall = planner = jax_s = 0.0
-    outcomes = []
+    outcomes, trial_steps = [], 0
     for start in range(0, args.trials, args.chunk):
         t0 = time.perf_counter()
         log = loop.run(trial_keys(cfg.experiment.seed, start, min(args.chunk, args.trials - start)))
@@ -44,12 +49,16 @@ def main():
         planner += float(np.nansum(log.search_ms)) / 1e3
         jax_s += float(log.jax_ms.sum()) / 1e3
         outcomes.append(log.outcome)
+        trial_steps += int(log.steps.sum())
     outcomes = np.concatenate(outcomes)
-    out = {"trials": args.trials, "chunk": args.chunk, "wall_s": wall, "planner_s": planner, "jax_s": jax_s,
-           "compile_and_warmup_s": compile_s, "success_rate": float((outcomes == 0).mean()), "machine": machine()}
-    print(f"{args.trials} closed-loop trials of 'ours' ({cfg.name}) in {wall:.1f} s (warm-up incl. compilation "
-          f"{compile_s:.1f} s); success {100 * out['success_rate']:.1f} %. Search {planner:.1f} s summed over the "
-          f"worker processes, host waiting for the batched JAX calls {jax_s:.1f} s (the two overlap)")
+    out = {"config": cfg.name, "planner": args.planner, "risk_bound": args.risk_bound, "trials": args.trials,
+           "chunk": args.chunk, "wall_s": wall, "trial_steps": trial_steps, "trial_steps_per_s": trial_steps / wall,
+           "planner_s": planner, "jax_s": jax_s, "compile_and_warmup_s": compile_s,
+           "success_rate": float((outcomes == 0).mean()), "machine": machine()}
+    print(f"{args.trials} closed-loop trials of {args.planner!r} ({cfg.name}) in {wall:.1f} s, "
+          f"{out['trial_steps_per_s']:.0f} trial-steps/s (warm-up incl. compilation {compile_s:.1f} s); success "
+          f"{100 * out['success_rate']:.1f} %. Search {planner:.1f} s summed over the worker processes, host "
+          f"waiting for the batched JAX calls {jax_s:.1f} s (the two overlap)")
     print(f"machine: {out['machine']}")
     write_json(args.json, out)
 

@@ -13,7 +13,7 @@ from jaxrisk.experiments.sweep import load_row, save_chunk
 from jaxrisk.intent import filter as flt
 from jaxrisk.intent import mismatch as mm
 from jaxrisk.intent.from_config import fit_library, intent_model
-from jaxrisk.intent.perception import RecognizerSettings, perceive
+from jaxrisk.intent.perception import RecognizerSettings, futures, perceive
 from jaxrisk.options import MismatchResponse
 from jaxrisk.world.scenario import Scenario
 
@@ -41,6 +41,11 @@ def toy_model():
     return model.replace(mismatch=calibration)
 
 
+def _dense(model, settings, seen):
+    """The full prediction a Perception's branches index."""
+    return seen.branches.dense(futures(model, settings))
+
+
 EAST_SLOW = np.stack([np.arange(W, dtype=np.float32) * 1.0, np.zeros(W, np.float32)], -1)
 EAST_TUBE = np.stack([np.arange(W, dtype=np.float32) * 2.0, np.zeros(W, np.float32)], -1)
 WEST_FAST = np.stack([-np.arange(W, dtype=np.float32) * 4.0, np.zeros(W, np.float32)], -1) + 50.0
@@ -59,11 +64,13 @@ def test_score_is_minus_the_best_state_loglik(toy_model):
 
 def test_physics_response_adds_the_constant_velocity_branch(toy_model):
     prior = flt.uniform_log_prior(toy_model.lib)
-    plain = perceive(toy_model, _settings(MismatchResponse.NONE), prior, WEST_FAST)
-    seen = perceive(toy_model, _settings(MismatchResponse.PHYSICS, physics_weight=0.5,
-                                         physics_accel_std_mps2=1.0, physics_lateral_std_mps=0.3), prior, WEST_FAST)
+    none = _settings(MismatchResponse.NONE)
+    physics = _settings(MismatchResponse.PHYSICS, physics_weight=0.5, physics_accel_std_mps2=1.0,
+                        physics_lateral_std_mps=0.3)
+    plain = perceive(toy_model, none, prior, WEST_FAST)
+    seen = perceive(toy_model, physics, prior, WEST_FAST)
     assert bool(plain.flagged) and bool(seen.flagged)
-    p, q = plain.prediction, seen.prediction
+    p, q = _dense(toy_model, none, plain), _dense(toy_model, physics, seen)
     # S - 1 tube branches scaled by 1 - q; the last slot is the constant-velocity branch of mass q.
     np.testing.assert_allclose(q.prob[:-1], 0.5 * p.prob[:-1], rtol=1e-6)
     assert float(q.prob[-1]) == pytest.approx(0.5)
@@ -88,18 +95,20 @@ def test_unflagged_prediction_is_the_tubes(toy_model):
     for response in MismatchResponse:
         seen = perceive(toy_model, _settings(response), prior, EAST_TUBE)
         assert not bool(seen.flagged)
-        jax.tree.map(np.testing.assert_array_equal, seen.prediction, off.prediction)
+        jax.tree.map(np.testing.assert_array_equal, seen.branches, off.branches)
 
 
 def test_widen_and_uniform_responses(toy_model):
     prior = flt.uniform_log_prior(toy_model.lib)
-    plain = perceive(toy_model, _settings(MismatchResponse.NONE), prior, EAST_SLOW)
+    none, widen = _settings(MismatchResponse.NONE), _settings(MismatchResponse.WIDEN, widen_factor=3.0)
+    plain = perceive(toy_model, none, prior, EAST_SLOW)
     assert bool(plain.flagged)
-    wide = perceive(toy_model, _settings(MismatchResponse.WIDEN, widen_factor=3.0), prior, EAST_SLOW)
-    np.testing.assert_allclose(wide.prediction.chol, 3.0 * plain.prediction.chol, rtol=1e-6)
-    np.testing.assert_array_equal(wide.prediction.mean, plain.prediction.mean)
-    uni = perceive(toy_model, _settings(MismatchResponse.UNIFORM), prior, EAST_SLOW)
-    pred = uni.prediction
+    wide = perceive(toy_model, widen, prior, EAST_SLOW)
+    p, q = _dense(toy_model, none, plain), _dense(toy_model, widen, wide)
+    np.testing.assert_allclose(q.chol, 3.0 * p.chol, rtol=1e-6)
+    np.testing.assert_array_equal(q.mean, p.mean)
+    uniform = _settings(MismatchResponse.UNIFORM)
+    pred = _dense(toy_model, uniform, perceive(toy_model, uniform, prior, EAST_SLOW))
     first = np.asarray(pred.maneuver[:, 0])
     mass = [float(jnp.sum(jnp.where(first == m, pred.prob, 0.0))) for m in range(3)]
     assert max(mass) - min(mass) < 0.05  # each maneuver ~1/3 (up to pruning), not the recognised belief

@@ -16,9 +16,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxrisk.intent.filter import uniform_log_prior
+from jaxrisk.intent.filter import filter_step, uniform_log_prior
 from jaxrisk.intent.from_config import fit_library, horizon_periods, intent_model
-from jaxrisk.intent.predict import recognize
+from jaxrisk.intent.predict import future_tables, predict_branches
 from jaxrisk.cli import build_parser
 from jaxrisk.experiments.figures import plot_profile
 from jaxrisk.experiments.profile import profile_config
@@ -319,15 +319,17 @@ def left_turn_planner(left_turn_cfg, lt_demos):
     model = intent_model(cfg, lib)
     sc = Scenario(cfg)
     i = cfg.intent
-    predict = jax.jit(jax.vmap(lambda w: recognize(model, uniform_log_prior(lib), w, i.scheme, horizon_periods(cfg),
-                                                   i.epsilon, i.max_branches)[1]))
+    h = horizon_periods(cfg)
+    predict = jax.jit(jax.vmap(lambda w: predict_branches(model, filter_step(model, uniform_log_prior(lib), w, i.scheme)
+                                                          .log_post, w, h, i.epsilon, i.max_branches)))
+    fut = future_tables(model, h)
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
     draws = agent_branch_draws(jax.random.key(cfg.risk.seed), sc.n_agents, i.max_branches, cfg.risk.samples)
     reset = jax.jit(sc.reset)  # one compilation instead of op-by-op dispatch
 
     def plan(seed):
         state = reset(jax.random.key(seed))
-        tables = jax.device_get(build(state, predict(state.history[1:]), draws))
+        tables = jax.device_get(build(state, predict(state.history[1:]), draws, fut))
         problem = vehicle_problem(cfg, sc, tables)
         return tables, problem, solve_gc_paused(problem, cfg.planner.risk_bound, cfg.planner.solver,
                                                 max_expansions=cfg.planner.max_expansions)

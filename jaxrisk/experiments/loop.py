@@ -28,7 +28,7 @@ import numpy as np
 
 from ..config import ScenarioConfig
 from ..intent.filter import IntentModel, uniform_log_prior
-from ..intent.perception import RecognizerSettings, perceive
+from ..intent.perception import RecognizerSettings, futures, perceive
 from ..planner.vehicle import make_planning_tables, problem_args
 from ..planner.workers import worker_pool
 from ..risk.tables import estimator_nodes
@@ -139,15 +139,14 @@ def _compiled(cfg: ScenarioConfig, mesh=None) -> Kernels:
         agent = lambda p, w, k, tg: perceive(model, settings, p, w, fixed, tg, k)
         return jax.vmap(jax.vmap(agent))(log_prior, states.history[:, 1:], hold, targets)
 
-    build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
+    build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks, batched=True)
     # The rows are gathered before the split, so each device builds the tables of its share of
     # the picked rows, whichever devices hold their states.
-    build_rows = shard(lambda picked, draws: jax.lax.map(lambda x: build(x[0], x[1], draws), picked),
-                       replicated=(1,))
+    build_rows = shard(build, replicated=(2, 3))
 
-    def tables(states, preds, rows, draws):
-        picked = jax.tree.map(lambda x: x[rows], (states, preds))
-        return build_rows(picked, draws)
+    def tables(states, branches, rows, draws, fut):
+        picked_states, picked_branches = jax.tree.map(lambda x: x[rows], (states, branches))
+        return build_rows(picked_states, picked_branches, draws, fut)
 
     return Kernels(jax.jit(shard(perceive_all, replicated=(0, 4, 5, 6))), jax.jit(tables),
                    jax.jit(shard(jax.vmap(sc.step))), jax.jit(shard(jax.vmap(sc.reset))),
@@ -185,6 +184,7 @@ class ClosedLoop:
         self.kernels = _compiled(cfg, trial_mesh(devices))
         self.draws = estimator_nodes(cfg.risk.estimator, jax.random.PRNGKey(cfg.risk.seed), self.n,
                                      cfg.intent.max_branches, cfg.risk.resolution)
+        self.futures = jax.jit(futures, static_argnums=1)(model, RecognizerSettings.from_config(cfg))
         self._accel_rule = jax.jit(self._acceleration_rule)
         self.uniform_prior = uniform_log_prior(model.lib)
 
@@ -224,7 +224,8 @@ class ClosedLoop:
         search = worker_pool(self.search_workers).submit if builtin and self.search_workers > 0 else _run_now
         plan = solve_piece if builtin else getattr(self.planner, "plan", None)
         k = 0
-        fetch = lambda st, pr, rows: jax.device_get(self.kernels.tables(st, pr, jnp.asarray(rows), self.draws))
+        fetch = lambda st, br, rows: jax.device_get(self.kernels.tables(st, br, jnp.asarray(rows), self.draws,
+                                                                        self.futures))
         with ThreadPoolExecutor(max_workers=TABLE_WORKERS) as threads:
             for k in range(t_max):
                 live = ~np.asarray(states.done)
@@ -233,11 +234,11 @@ class ClosedLoop:
                 live_idx = np.flatnonzero(live)
                 t0 = time.perf_counter()
                 seen = self.kernels.perceive(self.model, states, log_prior, hold, self.fixed, self.target, self.oracle)
-                log_prior, preds, probs, hold = seen.log_post, seen.prediction, seen.maneuver_probs, seen.hold
+                log_prior, branches, probs, hold = seen.log_post, seen.branches, seen.maneuver_probs, seen.hold
                 actions = np.array(self.kernels.fallback(states), np.int32)
                 pieces = []
                 if planner:
-                    pieces = [(rows, threads.submit(fetch, states, preds, padded))
+                    pieces = [(rows, threads.submit(fetch, states, branches, padded))
                               for rows, padded in table_pieces(live_idx)]
                 else:
                     acc_actions, committed = self._accel_rule(states, committed)

@@ -52,7 +52,7 @@ import numpy as np
 from ..config import ScenarioConfig, load_config, replace
 from ..intent.filter import uniform_log_prior
 from ..intent.from_config import fit_library, intent_model
-from ..intent.perception import RecognizerSettings, perceive
+from ..intent.perception import RecognizerSettings, futures, perceive
 from ..risk.tables import estimator_nodes
 from ..world.demos import generate_demonstrations
 from ..world.scenario import Scenario
@@ -104,8 +104,10 @@ def profile_config(base: ScenarioConfig, agents: int, horizon: int) -> ScenarioC
 class PlanningCase(NamedTuple):
     """Everything needed to plan in one (n agents, horizon) configuration.
 
-    cfg: ScenarioConfig; scenario: Scenario; build: jitted ``(state, pred, draws) ->
-    PlanningTables``; predict: jitted ``histories (n, W, 2) -> Prediction`` with an agent axis;
+    cfg: ScenarioConfig; scenario: Scenario; build: jitted ``(state, branches, draws) ->
+    PlanningTables`` (the future tables bound); predict: jitted ``histories (n, W, 2) ->
+    Branches`` with an agent axis; futures: the ``FutureTables`` they index
+    (``jax.vmap(lambda b: b.dense(futures))(branches)`` is the dense prediction);
     draws: (n, S, K, 2) float32 common random numbers; distribution: str, the agents' belief
     (``planning_case``).
     """
@@ -114,6 +116,7 @@ class PlanningCase(NamedTuple):
     scenario: Scenario
     build: object
     predict: object
+    futures: object
     draws: jax.Array
     distribution: str
 
@@ -135,13 +138,15 @@ def planning_case(cfg: ScenarioConfig, model, scenario: Scenario | None = None,
     target = jnp.full((m,), 1.0 / m) if distribution == "uniform" else None
 
     def one(window):
-        return perceive(model, settings, prior, window, fixed=True, target=target).prediction
+        return perceive(model, settings, prior, window, fixed=True, target=target).branches
 
     predict_all = jax.jit(jax.vmap(one))
-    build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
+    build_with = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
+    fut = jax.jit(futures, static_argnums=1)(model, settings)
+    build = lambda state, branches, draws: build_with(state, branches, draws, fut)
     draws = estimator_nodes(cfg.risk.estimator, jax.random.key(cfg.risk.seed), sc.n_agents, i.max_branches,
                             cfg.risk.resolution)
-    return PlanningCase(cfg, sc, build, predict_all, draws, distribution)
+    return PlanningCase(cfg, sc, build, predict_all, fut, draws, distribution)
 
 
 def representative_states(scenario: Scenario, count: int) -> list:

@@ -57,7 +57,7 @@ from flax import struct
 from ..config import ScenarioConfig
 from ..options import MismatchResponse
 from .likelihood import window_is_finite, window_loglik
-from .predict import Prediction, _chol_2x2
+from .predict import Branches, FutureTables, _chol_2x2
 from .tubes import cruise_frame
 
 MIN_SPEED = 0.5
@@ -138,27 +138,29 @@ def physics_branch(window, horizon: int, dt: float, cov_floor: float, accel_std:
     return mean, _chol_2x2(cov)
 
 
-def add_physics_branch(pred: Prediction, window, weight: float, dt: float, cov_floor: float, accel_std: float,
-                       lateral_std: float) -> Prediction:
+def add_physics_branch(br: Branches, fut: FutureTables, window, weight: float, dt: float, cov_floor: float,
+                       accel_std: float, lateral_std: float) -> Branches:
     """The ``physics`` response: the last branch slot becomes the constant-velocity branch of
-    mass ``weight``, the others are scaled by 1 - weight (module docstring)."""
-    horizon = pred.mean.shape[1]
-    direction = pred.mean[0, -1] - window[-1]
+    mass ``weight``, the others are scaled by 1 - weight (module docstring). ``fut``: the
+    tables ``br`` indexes (the most likely branch's motion gives the direction at low speed)."""
+    horizon = br.cruise.shape[0]
+    newest = fut.disp.reshape((-1,) + fut.disp.shape[2:])[br.state[0], -1]
+    direction = br.position + (newest + br.cruise[-1]) - window[-1]
     mean, chol = physics_branch(window, horizon, dt, cov_floor, accel_std, lateral_std, direction)
     keep = 1.0 - weight
-    dropped = pred.prob[-1]
-    prob = jnp.concatenate([keep * pred.prob[:-1], jnp.array([weight], pred.prob.dtype)])
-    return Prediction(prob=prob, maneuver=pred.maneuver.at[-1].set(pred.maneuver[0]),
-                      mean=pred.mean.at[-1].set(mean), chol=pred.chol.at[-1].set(chol),
-                      valid=pred.valid.at[-1].set(True), pruned_mass=keep * (pred.pruned_mass + dropped))
+    dropped = br.prob[-1]
+    prob = jnp.concatenate([keep * br.prob[:-1], jnp.array([weight], br.prob.dtype)])
+    return br.replace(prob=prob, state=br.state.at[-1].set(br.state[0]), valid=br.valid.at[-1].set(True),
+                      pruned_mass=keep * (br.pruned_mass + dropped), extra=jnp.ones((), bool),
+                      extra_mean=mean, extra_chol=chol)
 
 
-def widen(pred: Prediction, factor: float) -> Prediction:
+def widen(br: Branches, factor: float) -> Branches:
     """The ``widen`` response: every Cholesky factor times ``factor``."""
-    return pred.replace(chol=pred.chol * factor)
+    return br.replace(scale=br.scale * factor)
 
 
-def select(flag, a: Prediction, b: Prediction) -> Prediction:
+def select(flag, a: Branches, b: Branches) -> Branches:
     """``a`` where ``flag`` (a traced bool), else ``b``."""
     return jax.tree.map(lambda x, y: jnp.where(flag, x, y), a, b)
 

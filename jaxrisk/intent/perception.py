@@ -14,7 +14,7 @@ from ..config import ScenarioConfig
 from ..options import MismatchResponse, Scheme
 from . import mismatch as mm
 from .filter import IntentModel, filter_step, maneuver_probabilities
-from .predict import Prediction, predict
+from .predict import Branches, FutureTables, future_tables, predict_branches
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,9 @@ def horizon_periods(cfg: ScenarioConfig) -> int:
 @struct.dataclass
 class Perception:
     """One agent's step: log_post (M, L) the filter's posterior (the next step's prior),
-    prediction (S branches; for a flagged agent, after the mismatch response), maneuver_probs
+    branches (the prediction's S branches in index form, :class:`jaxrisk.intent.predict.Branches`:
+    ``branches.dense(futures(model, settings))`` is the full prediction; for a flagged agent,
+    after the mismatch response), maneuver_probs
     (M,) the recognized (or the baseline's fixed) maneuver distribution before any mismatch
     response, fallback () bool (the filter fell back
     to its prior), mismatch_score () (nats, :func:`jaxrisk.intent.mismatch.mismatch_score`),
@@ -62,12 +64,17 @@ class Perception:
     mismatch hold counter: pass it to the next step)."""
 
     log_post: jax.Array
-    prediction: Prediction
+    branches: Branches
     maneuver_probs: jax.Array
     fallback: jax.Array
     mismatch_score: jax.Array
     flagged: jax.Array
     hold: jax.Array
+
+
+def futures(model: IntentModel, settings: RecognizerSettings) -> FutureTables:
+    """The tables every agent's :attr:`Perception.branches` index (observation-independent)."""
+    return future_tables(model, settings.horizon_periods)
 
 
 def fixed_maneuver_posterior(log_post, mask, target):
@@ -106,12 +113,12 @@ def perceive(model: IntentModel, settings: RecognizerSettings, log_prior, window
         num_m = model.lib.num_maneuvers
         uniform = fixed_maneuver_posterior(used, model.lib.mask, jnp.full((num_m,), 1.0 / num_m))
         used = jnp.where(flagged, uniform, used)
-    pred = predict(model, used, window, settings.horizon_periods, settings.epsilon, settings.max_branches)
+    pred = predict_branches(model, used, window, settings.horizon_periods, settings.epsilon, settings.max_branches)
     if respond and ms.response == MismatchResponse.PHYSICS:
-        pred = mm.select(flagged, mm.add_physics_branch(pred, window, ms.physics_weight, settings.dt,
-                                                        settings.cov_floor, ms.physics_accel_std_mps2,
+        pred = mm.select(flagged, mm.add_physics_branch(pred, futures(model, settings), window, ms.physics_weight,
+                                                        settings.dt, settings.cov_floor, ms.physics_accel_std_mps2,
                                                         ms.physics_lateral_std_mps), pred)
     elif respond and ms.response == MismatchResponse.WIDEN:
         pred = mm.select(flagged, mm.widen(pred, ms.widen_factor), pred)
-    return Perception(log_post=fr.log_post, prediction=pred, maneuver_probs=probs, fallback=fr.fallback,
+    return Perception(log_post=fr.log_post, branches=pred, maneuver_probs=probs, fallback=fr.fallback,
                       mismatch_score=score, flagged=flagged, hold=hold)

@@ -147,6 +147,68 @@ def future_tables(model: IntentModel, horizon: int, cov_mode: str = "displacemen
     return FutureTables(maneuver=maneuver.astype(jnp.int32), disp=disp, chol=_chol_2x2(cov))
 
 
+@struct.dataclass
+class Branches:
+    """A :class:`Prediction` of ONE agent in index form: what the recognizer keeps per step.
+
+    The branches' futures are rows of the observation-independent :class:`FutureTables`, so
+    per agent only their indices and the agent's own translation are stored; ``dense`` gathers
+    the full prediction where it is read (the risk tables gather per trial, inside their loop).
+    Batch axes (trials, agents) are added in front with vmap.
+
+    Fields:
+      prob:        (S,) float32, as ``Prediction.prob``.
+      state:       (S,) int32, flat discrete state m * L + i of each branch (a row of the tables).
+      valid:       (S,) bool, as ``Prediction.valid``.
+      pruned_mass: () float32, as ``Prediction.pruned_mass``.
+      position:    (2,) float32, the agent's current position (newest window point).
+      cruise:      (h, 2) float32, :func:`cruise_motion` of the agent's window.
+      scale:       () float32, multiplies every Cholesky factor (1; the ``widen`` response).
+      extra:       () bool, slot S - 1 holds ``extra_mean``/``extra_chol`` instead of its state's
+                   future (the ``physics`` response, :mod:`jaxrisk.intent.mismatch`).
+      extra_mean:  (h, 2) float32, extra_chol: (h, 2, 2) float32 (zeros unless set).
+    """
+
+    prob: jax.Array
+    state: jax.Array
+    valid: jax.Array
+    pruned_mass: jax.Array
+    position: jax.Array
+    cruise: jax.Array
+    scale: jax.Array
+    extra: jax.Array
+    extra_mean: jax.Array
+    extra_chol: jax.Array
+
+    def dense(self, fut: FutureTables) -> Prediction:
+        """The full prediction of this agent (one agent: vmap for batch axes)."""
+        rows = lambda x: x.reshape((-1,) + x.shape[2:])[self.state]
+        mean = self.position + (rows(fut.disp) + self.cruise)
+        chol = rows(fut.chol) * self.scale
+        last = jnp.arange(self.state.shape[0]) == self.state.shape[0] - 1
+        use = (last & self.extra)[:, None, None]
+        return Prediction(prob=self.prob, maneuver=rows(fut.maneuver),
+                          mean=jnp.where(use, self.extra_mean, mean),
+                          chol=jnp.where(use[..., None], self.extra_chol, chol),
+                          valid=self.valid, pruned_mass=self.pruned_mass)
+
+
+def predict_branches(model: IntentModel, log_post, window, horizon: int = 24, eps: float = 1e-4,
+                     max_branches: int = 32) -> Branches:
+    """The index form of :func:`predict` (same arguments; the covariance mode is the
+    :class:`FutureTables`' the branches are gathered from)."""
+    lib = model.lib
+    window = jnp.asarray(window, lib.mean.dtype)
+    if window.ndim != 2 or window.shape[-1] != 2:
+        raise ValueError(f"window must be (w, 2) positions, newest last; got shape {window.shape}")
+    idx, prob, valid, pruned_mass = select_branches(log_post, eps, max_branches)
+    dtype = lib.mean.dtype
+    return Branches(prob=prob, state=idx, valid=valid, pruned_mass=pruned_mass, position=window[-1],
+                    cruise=cruise_motion(lib, window, horizon), scale=jnp.ones((), dtype),
+                    extra=jnp.zeros((), bool), extra_mean=jnp.zeros((horizon, 2), dtype),
+                    extra_chol=jnp.zeros((horizon, 2, 2), dtype))
+
+
 def predict(model: IntentModel, log_post, window, horizon: int = 24, eps: float = 1e-4,
             max_branches: int = 32, cov_mode: str = "displacement") -> Prediction:
     """Hybrid prediction (eqs. 7-8) of one agent from its filtered state.
@@ -168,16 +230,8 @@ def predict(model: IntentModel, log_post, window, horizon: int = 24, eps: float 
     Returns:
       Prediction (see its docstring); prob is not renormalised after pruning.
     """
-    lib = model.lib
-    window = jnp.asarray(window, lib.mean.dtype)
-    if window.ndim != 2 or window.shape[-1] != 2:
-        raise ValueError(f"window must be (w, 2) positions, newest last; got shape {window.shape}")
     fut = future_tables(model, horizon, cov_mode)
-    idx, prob, valid, pruned_mass = select_branches(log_post, eps, max_branches)
-    flat = lambda x: x.reshape((-1,) + x.shape[2:])[idx]
-    return Prediction(prob=prob, maneuver=flat(fut.maneuver),
-                      mean=window[-1] + (flat(fut.disp) + cruise_motion(lib, window, horizon)),
-                      chol=flat(fut.chol), valid=valid, pruned_mass=pruned_mass)
+    return predict_branches(model, log_post, window, horizon, eps, max_branches).dense(fut)
 
 
 def select_branches(log_post, eps: float = 1e-4, max_branches: int = 32):

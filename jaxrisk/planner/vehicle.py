@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ..intent.predict import Prediction
+from ..intent.predict import Branches, FutureTables
 from ..risk.tables import RiskTable, risk_tables
 from ..world.scenario import Scenario, WorldState
 from .problem import SearchResult
@@ -67,26 +67,41 @@ def action_sequences(num_actions: int, horizon: int) -> np.ndarray:
     return np.array(list(itertools.product(range(num_actions), repeat=horizon)), np.int32).reshape(-1, horizon)
 
 
-def make_planning_tables(scenario: Scenario, horizon: int, clocks: int):
-    """Jitted ``(state, pred, draws) -> PlanningTables`` for one trial (vmap it for B trials).
+def make_planning_tables(scenario: Scenario, horizon: int, clocks: int, batched: bool = False):
+    """Jitted ``(state, branches, draws, futures) -> PlanningTables`` for one trial.
 
-    pred: ``Prediction`` with a leading agent axis (n, ...), its horizon h >= horizon * clocks;
+    branches: ``Branches`` with a leading agent axis (n, ...), indexing ``futures`` (the
+    ``FutureTables`` they were predicted with), horizon h >= horizon * clocks; the prediction
+    is gathered here, per trial, rather than stored per agent by the recognizer;
     draws: (n, S, K, 2) nodes of the configured estimator (``scenario.cfg.risk.estimator``;
     ``risk.tables.estimator_nodes``), shared by all calls (common random numbers).
+    ``batched``: the builder takes B trials (states and branches with a leading B axis; the
+    tables gain one). The ego rollouts of all B trials are then one vectorised call, and the
+    tables are built one trial at a time (``lax.map``): one trial's working set fits in cache.
     """
     seqs = jnp.asarray(action_sequences(len(scenario.actions), horizon))
     num_maneuvers = len(scenario.maneuvers)
     safety = scenario.cfg.world.safety_distance_m
     estimator = scenario.cfg.risk.estimator
 
-    def build(state: WorldState, pred: Prediction, draws):
-        paths, s = jax.vmap(lambda q: scenario.ego_rollout(state, q, clocks))(seqs)
+    def rollouts(state: WorldState):
+        return jax.vmap(lambda q: scenario.ego_rollout(state, q, clocks))(seqs)
+
+    def tables(state: WorldState, branches: Branches, draws, futures: FutureTables, paths, s):
+        pred = jax.vmap(lambda b: b.dense(futures))(branches)
         table = risk_tables(paths, pred, state.mask[1:], draws, safety, num_maneuvers=num_maneuvers,
                             decision_clocks=clocks, horizon=horizon, estimator=estimator)
         return PlanningTables(risk=table, ego_s=s[:, clocks - 1::clocks], ego_s0=state.kin.s[0],
                               valid_actions=scenario.ego_action_valid(state))
 
-    return jax.jit(build)
+    def build(state, branches, draws, futures):
+        return tables(state, branches, draws, futures, *rollouts(state))
+
+    def build_batch(states, branches, draws, futures):
+        paths, s = jax.vmap(rollouts)(states)
+        return jax.lax.map(lambda x: tables(x[0], x[1], draws, futures, x[2], x[3]), (states, branches, paths, s))
+
+    return jax.jit(build_batch if batched else build)
 
 
 class VehicleProblem:
