@@ -7,6 +7,7 @@ import pytest
 
 from jaxrisk.intent import filter as flt
 from jaxrisk.intent import predict as pr
+from jaxrisk.intent.metrics import constant_velocity
 from jaxrisk.intent import tubes
 from jaxrisk.intent.likelihood import gaussian_logpdf, likelihood_tables
 
@@ -260,3 +261,19 @@ def test_cruise_axis_round_trips_through_the_file(tmp_path):
     with pytest.raises(ValueError, match="cruise_axis"):
         tubes.build_library(pos.astype(np.float32), np.full(3, 12), np.zeros(3, int), ["keep_lane"], 0.2,
                             cruise_axis=(2.0, 0.0))
+
+
+def test_constant_velocity_baselines_hand_solved():
+    # A window whose last step jumps: 1 m per period, then 1.5 m. Two-point velocity 1.5 m per
+    # period; window mean (4.5 - 0) / 4 = 1.125 m per period.
+    window = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.5, 1.0]])
+    steps = np.arange(1, 4)[:, None]
+    for xp in (np, jnp):
+        w = xp.asarray(window)
+        two = np.asarray(constant_velocity(w, xp.asarray(steps)))
+        mean = np.asarray(constant_velocity(w, xp.asarray(steps), smoothed=True))
+        np.testing.assert_allclose(two, [[6.0, 2.0], [7.5, 3.0], [9.0, 4.0]], rtol=1e-6)
+        np.testing.assert_allclose(mean, [[5.625, 1.25], [6.75, 1.5], [7.875, 1.75]], rtol=1e-6)
+    # Batched windows (..., w, 2) extrapolate each window on its own.
+    both = constant_velocity(np.stack([window, 2 * window]), steps, smoothed=True)
+    np.testing.assert_allclose(both[1], 2 * both[0])

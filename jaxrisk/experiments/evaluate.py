@@ -101,10 +101,8 @@ def recognizer_outcomes(cfg: ScenarioConfig, lib: TubeLibrary, windows: Windows,
 def smoothed_cv_errors(windows: Windows) -> np.ndarray:
     """(N, h) distances of the constant-velocity prediction at the window's mean velocity,
     (newest - oldest) / (w - 1) per step, from the true future."""
-    obs = np.asarray(windows.obs, np.float64)
-    velocity = (obs[:, -1] - obs[:, 0]) / (obs.shape[1] - 1)
-    steps = np.arange(1, windows.horizon + 1)[None, :, None]
-    pred = obs[:, -1:, :] + steps * velocity[:, None, :]
+    steps = np.arange(1, windows.horizon + 1)[:, None]
+    pred = mt.constant_velocity(np.asarray(windows.obs, np.float64), steps, smoothed=True)
     return np.linalg.norm(pred - np.asarray(windows.future, np.float64), axis=-1)
 
 

@@ -23,8 +23,9 @@ world demonstrations drawn with ``experiment.demo_seed``:
   mixture mean over t = 1..h; minADE/minFDE: best of ``k_samples`` = 6 samples; NLL: mean
   over pairs and future steps of -log p(x_true | mixture) (nats per position, branches
   renormalised over the kept ones); Brier: sum over maneuvers of (p_M - 1[M true])^2;
-  CV: constant velocity from the last two observed points. Every scheme is run and the
-  difference is reported.
+  CV: constant velocity from the last two observed points, and (``cv_smoothed``) from the
+  window's mean velocity (:func:`jaxrisk.intent.metrics.constant_velocity`); the stronger of
+  the two is the baseline (``cv_best_fde_m``). Every scheme is run and the difference is reported.
 
     jaxrisk intent --config configs/left_turn.toml --out results/left_turn
 """
@@ -75,7 +76,8 @@ def run_tracks(model: flt.IntentModel, tracks, key, num_steps: int, scheme: str,
                eps: float, max_branches: int, k_samples: int, cov_mode: str = "displacement"):
     """Filter and predict along tracks (N, T, 2); step j sees window tracks[j:j+w] and the
     future tracks[j+w:j+w+h] (T >= num_steps + w - 1 + h). All outputs have leading (N, J):
-    maneuver_probs (M,), fallback (), err_mean (h,), err_samples (k, h), nll (h,), err_cv (h,).
+    maneuver_probs (M,), fallback (), err_mean (h,), err_samples (k, h), nll (h,), err_cv (h,),
+    err_cv_smoothed (h,).
     """
     w = model.window.window
 
@@ -117,7 +119,7 @@ def paper_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tests: int,
     num_steps = PAPER_STEPS - (w - 1)
     need = num_steps + w - 1 + h
     trajs = jnp.pad(trajs, ((0, 0), (0, max(0, need - trajs.shape[1])), (0, 0)), mode="edge")
-    probs, _, err_mean, err_samples, _, _ = run_tracks(
+    probs, _, err_mean, err_samples, *_ = run_tracks(
         model, trajs, k_run, num_steps=num_steps, scheme=cfg.intent.scheme, horizon=h,
         eps=cfg.intent.epsilon, max_branches=cfg.intent.max_branches, k_samples=END_SAMPLES,
         cov_mode=cov_mode)
@@ -142,7 +144,7 @@ def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, l
     num_steps = int(lengths.max())
     out = {}
     for scheme in flt.SCHEMES:
-        probs, fallback, err_mean, err_samples, nll, err_cv = (np.asarray(x) for x in run_tracks(
+        probs, fallback, err_mean, err_samples, nll, err_cv, err_cv_s = (np.asarray(x) for x in run_tracks(
             model, tracks, key, num_steps=num_steps, scheme=scheme, horizon=h,
             eps=cfg.intent.epsilon, max_branches=cfg.intent.max_branches, k_samples=K_SAMPLES,
             cov_mode=cov_mode))
@@ -162,6 +164,9 @@ def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, l
             "brier": float(((probs - onehot) ** 2).sum(-1)[pair].mean()),
             "cv_ade_m": float(err_cv.mean(-1)[pair].mean()),
             "cv_fde_m": float(err_cv[..., -1][pair].mean()),
+            "cv_smoothed_ade_m": float(err_cv_s.mean(-1)[pair].mean()),
+            "cv_smoothed_fde_m": float(err_cv_s[..., -1][pair].mean()),
+            "cv_best_fde_m": min(float(err_cv[..., -1][pair].mean()), float(err_cv_s[..., -1][pair].mean())),
             "fallbacks": int(fallback[pair].sum()),
             "tests": int(len(lengths)), "pairs": int(pair.sum())}
     return out
@@ -204,6 +209,7 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
         s: {k: schemes[s][k] for k in ("accuracy", "ade_m", "fde_m", "nll", "brier")}
         for s in flt.SCHEMES}
     heldout["fde_reduction_vs_cv"] = 1.0 - heldout["fde_m"] / heldout["cv_fde_m"]
+    heldout["fde_reduction_vs_best_cv"] = 1.0 - heldout["fde_m"] / heldout["cv_best_fde_m"]
     return IntentEvaluation(
         scenario=cfg.name,
         paper_protocol=paper,

@@ -335,7 +335,8 @@ def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL) 
              "settings.", ""]
     lines += ["## Intent recognition", "",
               "| scenario | paper-protocol accuracy (paper) | end error m (paper) | held-out accuracy | "
-              "held-out FDE m | constant-velocity FDE m | FDE reduction | Brier | NLL |",
+              "held-out FDE m | constant-velocity FDE m (two points / window mean) | FDE reduction against the "
+              "stronger | Brier | NLL |",
               "|---|---|---|---|---|---|---|---|---|"]
     anchors = {"left_turn": (96.19, 2.02), "lane_change": (98.5, 2.23)}
     for name in CONFIGS:
@@ -343,8 +344,8 @@ def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL) 
         p, h = d["paper_protocol"], d["heldout_protocol"]
         a = anchors[name]
         lines.append(f"| {name} | {_pct(p['accuracy'])} ({a[0]}) | {p['end_displacement_error_m']:.2f} ({a[1]}) | "
-                     f"{_pct(h['accuracy'])} | {h['fde_m']:.2f} | {h['cv_fde_m']:.2f} | "
-                     f"{_pct(h['fde_reduction_vs_cv'])} % | {h['brier']:.3f} | {h['nll']:.2f} |")
+                     f"{_pct(h['accuracy'])} | {h['fde_m']:.2f} | {h['cv_fde_m']:.2f} / {h['cv_smoothed_fde_m']:.2f} | "
+                     f"{_pct(h['fde_reduction_vs_best_cv'])} % | {h['brier']:.3f} | {h['nll']:.2f} |")
     lines += ["", "## Table 1", ""]
     for name in CONFIGS:
         lines += _table1(out, name)

@@ -2,8 +2,9 @@
 
 Definitions shared by ``intent.json``, refinement and the real-data evaluation: ADE/FDE of the
 probability-weighted mixture mean, NLL per position under the mixture renormalised over the
-kept branches, Brier score (sum over maneuvers of (p_M - 1[M true])^2), constant-velocity
-errors from the last two observed points.
+kept branches, Brier score (sum over maneuvers of (p_M - 1[M true])^2), and the errors of two
+constant-velocity baselines (:func:`constant_velocity`): from the last two observed points, and
+from the window's mean velocity (smoothed), so that a predictor is compared with the stronger.
 """
 
 from __future__ import annotations
@@ -26,10 +27,23 @@ EVAL_CHUNK = 256
 """Windows per ``lax.map`` batch of :func:`window_outcomes`."""
 
 
+def constant_velocity(window, steps, smoothed: bool = False):
+    """Constant-velocity extrapolation from the newest point of window (..., w, 2) at ``steps``
+    (h, 1) control periods ahead -> (..., h, 2), for NumPy or JAX arrays. Velocity per period:
+    the last two points' difference, or (``smoothed``) the window's mean, (newest - oldest) / (w - 1),
+    which averages out the single-period jitter of a maneuver's start and of recorded positions."""
+    newest = window[..., -1:, :]
+    if smoothed:
+        velocity = (newest - window[..., :1, :]) / (window.shape[-2] - 1)
+    else:
+        velocity = newest - window[..., -2:-1, :]
+    return newest + steps * velocity
+
+
 def pair_metrics(pred: pr.Prediction, window, future, key, k_samples: int):
     """Errors of one prediction against the true future (h, 2).
 
-    Returns (err_mean (h,), err_samples (k, h), nll (h,), err_cv (h,)).
+    Returns (err_mean (h,), err_samples (k, h), nll (h,), err_cv (h,), err_cv_smoothed (h,)).
     """
     weight = pred.prob / jnp.sum(pred.prob)
     mean = jnp.einsum("s,sha->ha", weight, pred.mean)
@@ -40,10 +54,10 @@ def pair_metrics(pred: pr.Prediction, window, future, key, k_samples: int):
     logpdf = gaussian_logpdf(resid, pred.chol)
     logw = jnp.where(weight > 0, jnp.log(jnp.where(weight > 0, weight, 1.0)), -jnp.inf)
     nll = -jax.nn.logsumexp(logw[:, None] + logpdf, axis=0)
-    velocity = window[-1] - window[-2]
     steps = jnp.arange(1, future.shape[0] + 1, dtype=future.dtype)[:, None]
-    err_cv = jnp.linalg.norm(window[-1] + steps * velocity - future, axis=-1)
-    return err_mean, err_samples, nll, err_cv
+    err_cv, err_cv_smoothed = (jnp.linalg.norm(constant_velocity(window, steps, smooth) - future, axis=-1)
+                               for smooth in (False, True))
+    return err_mean, err_samples, nll, err_cv, err_cv_smoothed
 
 
 @struct.dataclass
@@ -71,7 +85,7 @@ def _outcomes(model: IntentModel, obs, future, horizon: int, scheme: str, eps: f
     def one(o, f):
         log_post = window_posterior(model, o, scheme)
         pred = pr.predict(model, log_post, o, horizon, eps, max_branches, cov_mode)
-        err_mean, _, nll, err_cv = pair_metrics(pred, o, f, key, 1)
+        err_mean, _, nll, err_cv, _ = pair_metrics(pred, o, f, key, 1)
         return Outcomes(log_probs=logsumexp(log_post, axis=-1), err_mean=err_mean, nll=nll, err_cv=err_cv)
 
     return jax.lax.map(lambda x: one(*x), (obs, future), batch_size=EVAL_CHUNK)
