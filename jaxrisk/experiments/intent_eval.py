@@ -166,9 +166,9 @@ def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, l
             "cv_fde_m": float(err_cv[..., -1][pair].mean()),
             "cv_smoothed_ade_m": float(err_cv_s.mean(-1)[pair].mean()),
             "cv_smoothed_fde_m": float(err_cv_s[..., -1][pair].mean()),
-            "cv_best_fde_m": min(float(err_cv[..., -1][pair].mean()), float(err_cv_s[..., -1][pair].mean())),
             "fallbacks": int(fallback[pair].sum()),
             "tests": int(len(lengths)), "pairs": int(pair.sum())}
+        out[scheme]["cv_best_fde_m"] = min(out[scheme]["cv_fde_m"], out[scheme]["cv_smoothed_fde_m"])
     return out
 
 

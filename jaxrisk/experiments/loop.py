@@ -184,7 +184,7 @@ class ClosedLoop:
         self.kernels = _compiled(cfg, trial_mesh(devices))
         self.draws = estimator_nodes(cfg.risk.estimator, jax.random.PRNGKey(cfg.risk.seed), self.n,
                                      cfg.intent.max_branches, cfg.risk.resolution)
-        self.futures = jax.jit(futures, static_argnums=1)(model, RecognizerSettings.from_config(cfg))
+        self.futures = futures(model, RecognizerSettings.from_config(cfg))
         self._accel_rule = jax.jit(self._acceleration_rule)
         self.uniform_prior = uniform_log_prior(model.lib)
 

@@ -142,7 +142,7 @@ def planning_case(cfg: ScenarioConfig, model, scenario: Scenario | None = None,
 
     predict_all = jax.jit(jax.vmap(one))
     build_with = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks)
-    fut = jax.jit(futures, static_argnums=1)(model, settings)
+    fut = futures(model, settings)
     build = lambda state, branches, draws: build_with(state, branches, draws, fut)
     draws = estimator_nodes(cfg.risk.estimator, jax.random.key(cfg.risk.seed), sc.n_agents, i.max_branches,
                             cfg.risk.resolution)

@@ -57,7 +57,7 @@ from flax import struct
 from ..config import ScenarioConfig
 from ..options import MismatchResponse
 from .likelihood import window_is_finite, window_loglik
-from .predict import Branches, FutureTables, _chol_2x2
+from .predict import Branches, FutureTables, _chol_2x2, state_rows
 from .tubes import cruise_frame
 
 MIN_SPEED = 0.5
@@ -144,8 +144,9 @@ def add_physics_branch(br: Branches, fut: FutureTables, window, weight: float, d
     mass ``weight``, the others are scaled by 1 - weight (module docstring). ``fut``: the
     tables ``br`` indexes (the most likely branch's motion gives the direction at low speed)."""
     horizon = br.cruise.shape[0]
-    newest = fut.disp.reshape((-1,) + fut.disp.shape[2:])[br.state[0], -1]
-    direction = br.position + (newest + br.cruise[-1]) - window[-1]
+    # The most likely branch's last dense mean minus the current position, summed in the order
+    # ``Branches.dense`` sums it, so the direction is bit for bit the dense prediction's.
+    direction = br.position + (state_rows(fut.disp, br.state[0])[-1] + br.cruise[-1]) - window[-1]
     mean, chol = physics_branch(window, horizon, dt, cov_floor, accel_std, lateral_std, direction)
     keep = 1.0 - weight
     dropped = br.prob[-1]

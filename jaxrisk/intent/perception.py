@@ -3,6 +3,7 @@ and the tests: filter (eq. 6) -> optional maneuver override -> hybrid prediction
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -72,8 +73,10 @@ class Perception:
     hold: jax.Array
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def futures(model: IntentModel, settings: RecognizerSettings) -> FutureTables:
-    """The tables every agent's :attr:`Perception.branches` index (observation-independent)."""
+    """The tables every agent's :attr:`Perception.branches` index (observation-independent;
+    jitted, and inlined where it is called inside a jitted step)."""
     return future_tables(model, settings.horizon_periods)
 
 

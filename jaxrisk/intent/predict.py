@@ -147,6 +147,11 @@ def future_tables(model: IntentModel, horizon: int, cov_mode: str = "displacemen
     return FutureTables(maneuver=maneuver.astype(jnp.int32), disp=disp, chol=_chol_2x2(cov))
 
 
+def state_rows(table, state):
+    """Rows ``state`` (flat discrete states m * L + i, any shape) of a per-state table (M, L, ...)."""
+    return table.reshape((-1,) + table.shape[2:])[state]
+
+
 @struct.dataclass
 class Branches:
     """A :class:`Prediction` of ONE agent in index form: what the recognizer keeps per step.
@@ -182,7 +187,7 @@ class Branches:
 
     def dense(self, fut: FutureTables) -> Prediction:
         """The full prediction of this agent (one agent: vmap for batch axes)."""
-        rows = lambda x: x.reshape((-1,) + x.shape[2:])[self.state]
+        rows = lambda table: state_rows(table, self.state)
         mean = self.position + (rows(fut.disp) + self.cruise)
         chol = rows(fut.chol) * self.scale
         last = jnp.arange(self.state.shape[0]) == self.state.shape[0] - 1
