@@ -40,6 +40,15 @@ class TubeFrame(Option):
     CRUISE = "cruise"
 
 
+class Longitudinal(Option):
+    """Along-road motion of a predicted branch (:mod:`jaxrisk.intent.longitudinal`): the tube's
+    (cruise at the window's mean speed plus the tube's along-road deviation), or the agent's
+    own newest speed with the spread of its residuals on the training drivers."""
+
+    TUBE = "tube"
+    OBSERVED_SPEED = "observed_speed"
+
+
 class TrackFrame(Option):
     """Coordinates of a recorded tracks CSV (:mod:`jaxrisk.data.tracks`): ``world`` (a fixed
     plane; each scene's road axis is estimated and the tracks are turned into its road

@@ -26,6 +26,9 @@ world demonstrations drawn with ``experiment.demo_seed``:
   CV: constant velocity from the last two observed points, and (``cv_smoothed``) from the
   window's mean velocity (:func:`jaxrisk.intent.metrics.constant_velocity`); the stronger of
   the two is the baseline (``cv_best_fde_m``). Every scheme is run and the difference is reported.
+  ``longitudinal``: the held-out scores of both along-road models (``intent.longitudinal``,
+  :mod:`jaxrisk.intent.longitudinal`) where both apply (cruise frame, simulated world); every
+  other number, the paper protocol's included, is the configured model's.
 
     jaxrisk intent --config configs/left_turn.toml --out results/left_turn
 """
@@ -43,7 +46,7 @@ from ..config import ScenarioConfig
 from ..intent import filter as flt
 from ..intent import predict as pr
 from ..intent import tubes
-from ..intent.from_config import fit_library, horizon_periods
+from ..intent.from_config import fit_library, fit_speed, horizon_periods
 from ..intent.metrics import pair_metrics
 from ..world import demos as world_demos
 from .results import IntentEvaluation
@@ -139,11 +142,11 @@ def paper_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tests: int,
 
 
 def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, lengths,
-                     maneuver, cov_mode: str = "displacement"):
+                     maneuver, cov_mode: str = "displacement", schemes=flt.SCHEMES):
     h, dt = horizon_periods(cfg), cfg.world.control_period_s
     num_steps = int(lengths.max())
     out = {}
-    for scheme in flt.SCHEMES:
+    for scheme in schemes:
         probs, fallback, err_mean, err_samples, nll, err_cv, err_cv_s = (np.asarray(x) for x in run_tracks(
             model, tracks, key, num_steps=num_steps, scheme=scheme, horizon=h,
             eps=cfg.intent.epsilon, max_branches=cfg.intent.max_branches, k_samples=K_SAMPLES,
@@ -191,7 +194,14 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
         lib = fit_library(cfg, world_demos.generate_demonstrations(cfg, e.demo_seed, e.demos_per_maneuver))
     succ = list(i.successors) if successors is None else successors
     # library_intent_model: a refined library's temperature (and switch probability) apply.
+    # Every number below is the configured along-road model's (intent.longitudinal); the held-out
+    # protocol also scores the other one (``longitudinal``) where it applies (cruise frame, simulated).
+    speed = fit_speed(cfg, lib) if cfg.simulated and tuple(lib.cruise_axis) != tubes.START_FRAME else None
+    along = {"tube": None, "observed_speed": speed}
+    if i.longitudinal == "observed_speed" and speed is None:
+        raise ValueError("intent.longitudinal = 'observed_speed' needs tubes in the cruise frame of a simulated world")
     model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
+    model = model.replace(speed=along[i.longitudinal])
     key = jax.random.PRNGKey(seed)
     h = horizon_periods(cfg)
     tracks, lengths, maneuver = heldout_tracks(cfg, e.heldout_seed, e.demos_per_maneuver, h)
@@ -200,6 +210,7 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     # likelihood models exactly. Our default (displacement covariances) is reported beside.
     tests = PAPER_TESTS.get(cfg.name, 1000) if paper_tests is None else paper_tests
     paper_model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, "marginal")
+    paper_model = paper_model.replace(speed=model.speed)
     paper = paper_protocol(cfg, paper_model, jax.random.fold_in(key, 0), tests, "marginal")
     paper["likelihood_cov"] = paper["prediction_cov"] = "marginal"
     paper["default_model"] = paper_protocol(cfg, model, jax.random.fold_in(key, 0), tests)
@@ -208,6 +219,15 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     heldout["scheme_comparison"] = {
         s: {k: schemes[s][k] for k in ("accuracy", "ade_m", "fde_m", "nll", "brier")}
         for s in flt.SCHEMES}
+    if speed is not None:
+        def scored(sm):
+            if sm is model.speed:
+                return schemes[i.scheme]
+            return heldout_protocol(cfg, model.replace(speed=sm), jax.random.fold_in(key, 1), tracks, lengths,
+                                    maneuver, schemes=(i.scheme,))[i.scheme]
+
+        keep = ("accuracy", "brier", "ade_m", "fde_m", "min_fde_m", "nll", "cv_best_fde_m")
+        heldout["longitudinal"] = {name: {k: scored(sm)[k] for k in keep} for name, sm in along.items()}
     heldout["fde_reduction_vs_cv"] = 1.0 - heldout["fde_m"] / heldout["cv_fde_m"]
     heldout["fde_reduction_vs_best_cv"] = 1.0 - heldout["fde_m"] / heldout["cv_best_fde_m"]
     return IntentEvaluation(
@@ -225,7 +245,7 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
             "temperature": lib.temperature,
             "successors": [lib.names[s] if s >= 0 else "hold"
                            for s in np.asarray(model.trans.successor).tolist()],
-            "short_rule": short_rule, "likelihood_cov": cov_source,
+            "short_rule": short_rule, "likelihood_cov": cov_source, "longitudinal": str(i.longitudinal),
             "prediction_cov": "displacement", "seed": seed,
             "paper_pool_per_maneuver": POOL_PER_MANEUVER, "paper_steps": PAPER_STEPS,
             "paper_end_samples": END_SAMPLES, "k_samples": K_SAMPLES,

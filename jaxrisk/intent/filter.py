@@ -73,6 +73,9 @@ class IntentModel:
       mismatch: a ``jaxrisk.intent.mismatch.MismatchCalibration`` (the threshold of the
               model-mismatch signal), or None: nothing is flagged
               (:func:`jaxrisk.intent.from_config.intent_model` attaches it).
+      speed:  a ``jaxrisk.intent.longitudinal.SpeedModel``: branches move along the road at
+              the agent's observed speed (``intent.longitudinal = "observed_speed"``), or None:
+              at the tubes' (:mod:`jaxrisk.intent.longitudinal`).
     """
 
     lib: TubeLibrary
@@ -80,6 +83,7 @@ class IntentModel:
     pair: LikelihoodTables
     trans: Transitions
     mismatch: object = None
+    speed: object = None
 
 
 @struct.dataclass

@@ -13,12 +13,13 @@ from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
 from ..options import TrackFrame
 from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, library_intent_model
+from .longitudinal import SpeedModel, fit_speed_model
 from .mismatch import MismatchCalibration, conformal_threshold, track_scores
 from .perception import horizon_periods
 from .tubes import START_FRAME, TubeLibrary, build_library_from, load_library, travel_axis_of
 from .windows import TrackSplit, split_tracks
 
-__all__ = ["calibrate_mismatch", "check_library_frame", "check_tracks_frame", "default_frame", "demos_from_tracks",
+__all__ = ["calibrate_mismatch", "fit_speed", "check_library_frame", "check_tracks_frame", "default_frame", "demos_from_tracks",
            "fit_library", "horizon_periods", "intent_model", "library_for",
            "library_from_tracks", "read_config_tracks", "scenario_travel_axis", "split_track_set"]
 
@@ -123,7 +124,17 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
     # A recorded config has no world to calibrate on: its recognizer reports no mismatch.
     if (cfg.mismatch.enabled and cfg.simulated) if calibrate is None else calibrate:
         model = model.replace(mismatch=calibrate_mismatch(cfg, model))
+    if i.longitudinal == "observed_speed":
+        model = model.replace(speed=fit_speed(cfg, lib))
     return model
+
+
+def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary) -> SpeedModel:
+    """The observed-speed model's along-road spread (:mod:`jaxrisk.intent.longitudinal`) on the
+    demonstration drivers (``experiment.demo_seed``, the tubes' own), each continued h steps."""
+    e, h = cfg.experiment, horizon_periods(cfg)
+    demos, tracks = demonstration_rollouts(cfg, e.demo_seed, e.demos_per_maneuver, h)
+    return fit_speed_model(lib, tracks, demos.lengths, demos.maneuver, cfg.intent.window, h)
 
 
 def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:

@@ -7,6 +7,7 @@ from flax import struct
 from jax.scipy.special import logsumexp
 
 from ..options import CovSource, values
+from . import longitudinal
 from .filter import IntentModel, filter_step
 from .tubes import TubeLibrary, cruise_frame
 
@@ -115,7 +116,7 @@ class FutureTables:
     Fields:
       maneuver: (M, L, h) int32, maneuver at future step t = 1..h.
       disp:     (M, L, h, 2) float32, mean displacement from the current position (m), in
-                the library's frame.
+                the library's frame (with ``model.speed``: its across-road part only).
       chol:     (M, L, h, 2, 2) float32, lower Cholesky factor of its covariance.
     """
 
@@ -144,6 +145,8 @@ def future_tables(model: IntentModel, horizon: int, cov_mode: str = "displacemen
                         indexing="ij")
     roll = lambda m, i: _rollout(lib, model.trans.successor, m, i, horizon, cov_mode)
     maneuver, disp, cov = jax.vmap(jax.vmap(roll))(m, i)
+    if model.speed is not None:
+        disp, cov = longitudinal.speed_futures(lib, model.speed, disp, cov)
     return FutureTables(maneuver=maneuver.astype(jnp.int32), disp=disp, chol=_chol_2x2(cov))
 
 
@@ -167,7 +170,9 @@ class Branches:
       valid:       (S,) bool, as ``Prediction.valid``.
       pruned_mass: () float32, as ``Prediction.pruned_mass``.
       position:    (2,) float32, the agent's current position (newest window point).
-      cruise:      (h, 2) float32, :func:`cruise_motion` of the agent's window.
+      cruise:      (h, 2) float32, the along-road motion every branch adds: :func:`cruise_motion`
+                   of the agent's window, or with ``model.speed`` its observed speed's
+                   (:func:`jaxrisk.intent.longitudinal.speed_motion`).
       scale:       () float32, multiplies every Cholesky factor (1; the ``widen`` response).
       extra:       () bool, slot S - 1 holds ``extra_mean``/``extra_chol`` instead of its state's
                    future (the ``physics`` response, :mod:`jaxrisk.intent.mismatch`).
@@ -208,8 +213,10 @@ def predict_branches(model: IntentModel, log_post, window, horizon: int = 24, ep
         raise ValueError(f"window must be (w, 2) positions, newest last; got shape {window.shape}")
     idx, prob, valid, pruned_mass = select_branches(log_post, eps, max_branches)
     dtype = lib.mean.dtype
+    along = (cruise_motion(lib, window, horizon) if model.speed is None
+             else longitudinal.speed_motion(lib, window, horizon))
     return Branches(prob=prob, state=idx, valid=valid, pruned_mass=pruned_mass, position=window[-1],
-                    cruise=cruise_motion(lib, window, horizon), scale=jnp.ones((), dtype),
+                    cruise=along, scale=jnp.ones((), dtype),
                     extra=jnp.zeros((), bool), extra_mean=jnp.zeros((horizon, 2), dtype),
                     extra_chol=jnp.zeros((horizon, 2, 2), dtype))
 
