@@ -5,7 +5,9 @@ resampled), w = 10, S = 32 branches, h = 24 steps (4.8 s at 0.2 s). Reports the 
 time (first call) apart from the median run time over repeats, for several B, of the step
 the closed loop runs (the prediction in index form, ``predict.Branches``) and, for
 comparison, of the same step writing out every branch's means and Cholesky factors
-(``predict.recognize``, what the evaluation reads).
+(``predict.recognize``, what the evaluation reads), and of the closed loop's step with the
+observed-speed along-road model (``intent.longitudinal``; the same demonstrations in the
+cruise frame, the model's spread fitted on their windows).
     python benchmarks/intent_step.py [--json PATH] [--scheme window|recursive|paper]
 """
 
@@ -13,11 +15,15 @@ import argparse
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from common import machine, time_call, write_json
 from jaxrisk.intent import filter as flt
+from jaxrisk.intent import longitudinal as lo
 from jaxrisk.intent import predict as pr
 from jaxrisk.intent import tubes
+from jaxrisk.intent.windows import make_windows
+from jaxrisk.world.demos import Demonstrations
 
 AGENTS = 3
 WINDOW = 10
@@ -36,14 +42,26 @@ def main():
     pos, lens, man = tubes.synthetic_demonstrations(jax.random.PRNGKey(0), 30)
     lib = tubes.build_library(pos, lens, man, tubes.SYNTHETIC_MANEUVERS, 0.2,
                               tube_length=TUBE_LENGTH)
-    model = flt.make_intent_model(lib, WINDOW, successors=["straight", "hold", "straight"])
+    successors = ["straight", "hold", "straight"]
+    model = flt.make_intent_model(lib, WINDOW, successors=successors)
+    cruise_lib = tubes.build_library(pos, lens, man, tubes.SYNTHETIC_MANEUVERS, 0.2,
+                                     tube_length=TUBE_LENGTH, cruise_axis=(1.0, 0.0))
+    demos = Demonstrations(positions=np.asarray(pos), lengths=np.asarray(lens), maneuver=np.asarray(man),
+                           seeds=np.arange(len(lens)), maneuver_names=tubes.SYNTHETIC_MANEUVERS,
+                           control_period=0.2)
+    train = make_windows(demos, WINDOW, HORIZON)
+    speed_model = flt.make_intent_model(cruise_lib, WINDOW, successors=successors).replace(
+        speed=lo.fit_speed_model(cruise_lib, train.obs, train.future, train.label, train.future_mask))
 
-    def branches(log_prior, window):
-        log_post = flt.filter_step(model, log_prior, window, args.scheme).log_post
-        return pr.predict_branches(model, log_post, window, horizon=HORIZON, max_branches=BRANCHES)
+    def branches_of(m):
+        def step(log_prior, window):
+            log_post = flt.filter_step(m, log_prior, window, args.scheme).log_post
+            return pr.predict_branches(m, log_post, window, horizon=HORIZON, max_branches=BRANCHES)
+        return step
 
     dense = lambda p, w: pr.recognize(model, p, w, args.scheme, horizon=HORIZON, max_branches=BRANCHES)
-    steps = {name: jax.jit(jax.vmap(jax.vmap(f))) for name, f in (("branches", branches), ("dense", dense))}
+    steps = {name: jax.jit(jax.vmap(jax.vmap(f))) for name, f in (
+        ("branches", branches_of(model)), ("dense", dense), ("observed_speed", branches_of(speed_model)))}
     out = {"machine": machine(), "scheme": args.scheme, "window": WINDOW, "horizon": HORIZON,
            "branches": BRANCHES, "maneuvers": lib.num_maneuvers, "tube_length": TUBE_LENGTH,
            "agents": AGENTS, "by_trials": {}}
@@ -61,11 +79,12 @@ def main():
         for name, step in steps.items():
             first, median, _ = time_call(step, prior, windows, repeats=args.repeats)
             row[name] = {"compile_s": first, "median_ms": median * 1e3}
-            print(f"B={trials:5d} x {AGENTS} agents, {name:8s}: first call (compile + run) {first:.2f} s, "
+            print(f"B={trials:5d} x {AGENTS} agents, {name:14s}: first call (compile + run) {first:.2f} s, "
                   f"median run {median * 1e3:.2f} ms")
     big = out["by_trials"]["1000"]
     out.update(compile_s=big["branches"]["compile_s"], median_ms=big["branches"]["median_ms"],
-               dense_median_ms=big["dense"]["median_ms"], trials=1000)
+               dense_median_ms=big["dense"]["median_ms"],
+               observed_speed_median_ms=big["observed_speed"]["median_ms"], trials=1000)
     print(f"machine: {out['machine']}")
     write_json(args.json, out)
 

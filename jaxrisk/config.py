@@ -144,7 +144,7 @@ class IntentConfig:
     max_branches: int = _f(16, 1, 4096)
     successors: tuple[str, ...] = ("forward", "hold")
     frame: TubeFrame = TubeFrame.START  # "cruise": lane change and recorded only
-    longitudinal: Longitudinal = Longitudinal.TUBE  # "observed_speed": cruise frame, simulated worlds
+    longitudinal: Longitudinal = Longitudinal.TUBE  # "observed_speed": cruise frame only
     medoid_sample: int = _f(512, 2, 1_000_000, doc="exact medoid up to this many "
                             "demonstrations of a maneuver, else the medoid of a seeded subset")
 
@@ -390,10 +390,9 @@ def _validate(cfg: ScenarioConfig) -> None:
     i = cfg.intent
     _require(i.frame == "start" or cfg.kind == "lane_change",
              f"intent.frame = 'cruise' needs a straight road (kind lane_change or recorded), not {cfg.kind}")
-    _require(i.longitudinal == "tube" or (i.frame == "cruise" and cfg.simulated),
-             f"intent.longitudinal = 'observed_speed' needs intent.frame = 'cruise' (a road axis to move along) "
-             f"and a simulated world (its residuals are fitted on the demonstration drivers); got frame "
-             f"{i.frame!r}, kind {cfg.kind}")
+    _require(i.longitudinal == "tube" or i.frame == "cruise",
+             f"intent.longitudinal = 'observed_speed' needs intent.frame = 'cruise' (a road axis to move "
+             f"along), got {i.frame!r}")
     _require(cfg.risk.directions % 2 == 0,
              f"risk.directions = {cfg.risk.directions} must be even (the error estimate halves it)")
     h_steps = round(i.horizon_s / cfg.world.control_period_s)

@@ -46,18 +46,40 @@ def test_fit_matches_brute_force(lib):
     t = np.arange(W - 1 + t_max + H)[None, :, None] * 0.2
     tracks = 10.0 * t * np.asarray(AXIS) + 0.5 * accel * t**2 + rng.normal(0, 0.05, (n, t.shape[1], 2))
     maneuver = np.arange(n) % 3
-    sm = lo.fit_speed_model(lib, tracks, lengths, maneuver, W, H)
+    obs, future, pair = lo.track_windows(tracks, lengths, W, H)
+    label = np.broadcast_to(maneuver[:, None], pair.shape)
+    sm = lo.fit_speed_model(lib, obs[pair], future[pair], label[pair])
     want, counts = brute_along_var(tracks, lengths, maneuver, np.asarray(AXIS), W, H, lib.cov_floor, 3)
     np.testing.assert_allclose(np.asarray(sm.along_var), want, rtol=1e-5)
     np.testing.assert_array_equal(np.asarray(sm.windows), counts)
 
 
-def test_fit_refuses_short_tracks_and_missing_maneuvers(lib):
-    tracks = np.zeros((3, W - 1 + 5 + H, 2))
+def test_fit_refuses_short_tracks_and_missing_futures(lib):
     with pytest.raises(ValueError, match="too short"):
-        lo.fit_speed_model(lib, tracks[:, :-1], np.full(3, 5), np.arange(3), W, H)
+        lo.track_windows(np.zeros((3, W - 2 + 5 + H, 2)), np.full(3, 5), W, H)
+    obs, future = np.zeros((4, W, 2)), np.zeros((4, H, 2))
     with pytest.raises(ValueError, match="'curve'"):
-        lo.fit_speed_model(lib, tracks, np.full(3, 5), np.array([0, 1, 1]), W, H)
+        lo.fit_speed_model(lib, obs, future, np.array([0, 1, 1, 0]))
+    mask = np.ones((4, H), bool)
+    mask[3, -1] = False
+    with pytest.raises(ValueError, match=f"'curve' with a future {H} steps"):
+        lo.fit_speed_model(lib, obs, future, np.array([0, 1, 1, 2]), mask)
+
+
+def test_masked_future_steps_are_left_out(lib):
+    rng = np.random.default_rng(2)
+    obs, future = rng.normal(size=(6, W, 2)), rng.normal(size=(6, H, 2))
+    mask = np.ones((6, H), bool)
+    mask[0, 2:] = False
+    future_poisoned = future.copy()
+    future_poisoned[0, 2:] = 1e6
+    label = np.array([0, 0, 1, 1, 2, 2])
+    a = lo.fit_speed_model(lib, obs, future, label, mask)
+    b = lo.fit_speed_model(lib, obs, future_poisoned, label, mask)
+    np.testing.assert_array_equal(np.asarray(a.along_var), np.asarray(b.along_var))
+    u = np.asarray(AXIS)
+    r = (future[1, 2:] - obs[1, -1]) @ u - ((obs[1, -1] - obs[1, -2]) @ u) * np.arange(3, H + 1)
+    np.testing.assert_allclose(np.asarray(a.along_var)[0, 2:], r**2 + lib.cov_floor, rtol=1e-5)
 
 
 def test_prediction_keeps_the_tube_across_the_road_and_the_speed_along_it(lib):

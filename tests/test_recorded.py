@@ -363,3 +363,28 @@ def test_recorded_config_names_its_maneuvers(tmp_path):
     demos = lane_tracks()._replace(maneuver_names=names)
     lib = fc.fit_library(cfg, demos)
     assert lib.names == names
+
+
+def test_observed_speed_on_recorded_tracks_fits_on_the_training_tracks(fitted, files, tmp_path):
+    from jaxrisk.intent import longitudinal as lo
+
+    root, cfg_path = files
+    path = tmp_path / "observed.toml"
+    path.write_text(cfg_path.read_text().replace('frame = "cruise"', 'frame = "cruise"\nlongitudinal = "observed_speed"'))
+    cfg = load_config(path)
+    lib = tubes.load_library(fitted)
+    test = fc.read_config_tracks(cfg, root / "test.csv", quiet=True)
+    train = fc.read_config_tracks(cfg, root / "train.csv", quiet=True)
+    with pytest.raises(ValueError, match="training tracks"):
+        ev.evaluate_tracks(cfg, lib, test, None)
+    res = ev.evaluate_tracks(cfg, lib, test, train)
+    tw = make_windows(train.demos, 4, 4, 1)
+    speed = lo.fit_speed_model(lib, tw.obs, tw.future, tw.label, tw.future_mask)
+    win = make_windows(test.demos, 4, 4, 1)
+    o = mt.window_outcomes(fc.intent_model(cfg, lib, speed=speed), win, max_branches=8)
+    full = win.future_mask.all(1)
+    assert res["fde_m"] == pytest.approx(np.asarray(o.err_mean, np.float64)[full, -1].mean(), rel=1e-6)
+    tube = ev.evaluate_tracks(load_config(cfg_path), lib, test, train)
+    assert res["fde_m"] != pytest.approx(tube["fde_m"], rel=1e-3)
+    with pytest.raises(ValueError, match="training tracks"):
+        fc.intent_model(cfg, lib)

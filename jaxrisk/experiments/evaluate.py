@@ -53,6 +53,7 @@ from ..config import ScenarioConfig
 from ..data.tracks import TrackSet
 from ..intent import metrics as mt
 from ..intent.from_config import check_tracks_frame, intent_model
+from ..intent.longitudinal import SpeedModel, fit_speed_model
 from ..intent.perception import horizon_periods
 from ..intent.tubes import TubeLibrary
 from ..intent.windows import Windows, make_windows
@@ -76,11 +77,12 @@ def _bar(total: int, desc: str, progress: bool | None):
 
 
 def recognizer_outcomes(cfg: ScenarioConfig, lib: TubeLibrary, windows: Windows,
-                        progress: bool | None = None) -> mt.Outcomes:
+                        progress: bool | None = None, speed: SpeedModel | None = None) -> mt.Outcomes:
     """:func:`jaxrisk.intent.metrics.window_outcomes` of the config's recognizer on every
-    window, EVAL_CHUNK windows per call, with a progress bar."""
+    window, EVAL_CHUNK windows per call, with a progress bar; ``speed``: the observed-speed
+    model's spread (``intent.longitudinal = "observed_speed"``)."""
     i = cfg.intent
-    model = intent_model(cfg, lib)
+    model = intent_model(cfg, lib, speed=speed)
     n = len(windows.label)
     parts = []
     with _bar(n, "evaluate", progress) as bar:
@@ -172,6 +174,19 @@ def _errors(err: np.ndarray, mask: np.ndarray, rows: np.ndarray) -> dict:
             "fde_m": float(e[np.arange(len(rows)), last].mean())}
 
 
+def training_speed(cfg: ScenarioConfig, lib: TubeLibrary, train: TrackSet | None) -> SpeedModel | None:
+    """With ``intent.longitudinal = "observed_speed"``, its along-road spread fitted on the
+    windows of the labelled training tracks (:mod:`jaxrisk.intent.longitudinal`); else None."""
+    if cfg.intent.longitudinal != "observed_speed":
+        return None
+    if train is None:
+        raise ValueError("intent.longitudinal = 'observed_speed' fits its along-road spread on the "
+                         "training tracks: give --train-tracks or --split")
+    labelled = np.flatnonzero(train.demos.maneuver >= 0)
+    win = make_windows(train.demos.subset(labelled), cfg.intent.window, horizon_periods(cfg), cfg.recorded.stride)
+    return fit_speed_model(lib, win.obs, win.future, win.label, win.future_mask)
+
+
 def threshold_baseline(cfg: ScenarioConfig, train: TrackSet | None, names) -> dict:
     """The fitted lateral-speed threshold (module docstring), or why there is none."""
     if not all(n in names for n in LANE_NAMES):
@@ -216,7 +231,7 @@ def evaluate_tracks(cfg: ScenarioConfig, lib: TubeLibrary, test: TrackSet,
     demos = test.demos.subset(labelled)
     info = type(test.info)(*(np.asarray(f)[labelled] for f in test.info))
     windows = make_windows(demos, w, h, cfg.recorded.stride)
-    out = recognizer_outcomes(cfg, lib, windows, progress)
+    out = recognizer_outcomes(cfg, lib, windows, progress, speed=training_speed(cfg, lib, train))
 
     log_probs = np.asarray(out.log_probs, np.float64)
     probs = np.exp(log_probs)

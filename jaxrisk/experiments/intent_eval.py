@@ -199,7 +199,8 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     speed = fit_speed(cfg, lib) if cfg.simulated and tuple(lib.cruise_axis) != tubes.START_FRAME else None
     along = {"tube": None, "observed_speed": speed}
     if i.longitudinal == "observed_speed" and speed is None:
-        raise ValueError("intent.longitudinal = 'observed_speed' needs tubes in the cruise frame of a simulated world")
+        raise ValueError("intent.longitudinal = 'observed_speed': jaxrisk intent scores it on a simulated world in the "
+                         "cruise frame; score recorded tracks with jaxrisk evaluate --train-tracks/--split")
     model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
     model = model.replace(speed=along[i.longitudinal])
     key = jax.random.PRNGKey(seed)

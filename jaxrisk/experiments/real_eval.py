@@ -23,6 +23,8 @@ Protocol (``real_eval``; writes ``real_eval.json``):
   recognizer that (rightly) says so would count as never detecting. Read the latency next
   to the keep_lane accuracy: a recognizer that calls every window a lane change has
   latency -6 s.
+- Along-road model. ``observed_speed``: the fitted tubes with the observed-speed along-road
+  model (:mod:`jaxrisk.intent.longitudinal`, its spread fitted on every training window).
 - Baselines. Constant velocity (last two points) for ADE/FDE; a lateral-speed threshold
   classifier: v = (y_newest - y_oldest) / ((w - 1) * 1 s), change_left when v > theta,
   change_right when v < -theta, else keep_lane, with theta maximising balanced accuracy
@@ -47,6 +49,7 @@ from ..intent import metrics as mt
 from ..intent import refine as rf
 from ..intent import windows as wn
 from ..intent.filter import make_intent_model
+from ..intent.longitudinal import fit_speed_model
 from ..intent.tubes import build_library_from
 
 DATA_ROOT = gl.DATA_ROOT
@@ -178,8 +181,11 @@ def real_eval(root=DATA_ROOT, *, window: int = WINDOW, horizon: int = HORIZON,
     val = wn.make_windows(demos.subset(val_idx), window, horizon, 1)
     refined, report = rf.refine(lib, train, val, seed=seed, successors=list(SUCCESSORS),
                                 **(REFINE_QUICK if quick else REFINE))
-    models = {"before": make_intent_model(lib, window, successors=list(SUCCESSORS)),
-              "after": rf.refined_model(refined, report, window, list(SUCCESSORS))}
+    every = wn.make_windows(demos, window, horizon, 1)
+    before = make_intent_model(lib, window, successors=list(SUCCESSORS))
+    speed = fit_speed_model(lib, every.obs, every.future, every.label, every.future_mask)
+    models = {"before": before, "after": rf.refined_model(refined, report, window, list(SUCCESSORS)),
+              "observed_speed": before.replace(speed=speed)}
     result = {"models": {}}
     for name, model in models.items():
         out = mt.window_outcomes(model, test)
@@ -190,7 +196,6 @@ def real_eval(root=DATA_ROOT, *, window: int = WINDOW, horizon: int = HORIZON,
     cv = {k: {"ade_m": v["cv_ade_m"], "fde_m": v["cv_fde_m"]}
           for k, v in result["models"]["before"].items()}
 
-    every = wn.make_windows(demos, window, horizon, 1)
     theta = fit_threshold(lateral_speed(every.obs, CONTROL_PERIOD), every.label)
     pred_thr = np.asarray(threshold_classify(lateral_speed(test.obs, CONTROL_PERIOD), theta))
     onehot = np.eye(lib.num_maneuvers)[pred_thr]
@@ -237,7 +242,7 @@ def format_result(result: dict) -> str:
              f"{'detect':>8s}{'lat.med':>8s}"]
     fmt = lambda d, k, spec: format(d[k], spec) if d.get(k) is not None else "-".rjust(
         int(spec.split(".")[0]))
-    for name in ("before", "after", "threshold"):
+    for name in ("before", "after", "observed_speed", "threshold"):
         for rec, d in result["models"][name].items():
             lines.append(f"{name + ' ' + rec:18s}{fmt(d, 'accuracy', '7.3f')}"
                          f"{fmt(d, 'brier', '7.3f')}{fmt(d, 'maneuver_nll', '7.2f')}"

@@ -13,7 +13,7 @@ from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
 from ..options import TrackFrame
 from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, library_intent_model
-from .longitudinal import SpeedModel, fit_speed_model
+from .longitudinal import SpeedModel, fit_speed_model, track_windows
 from .mismatch import MismatchCalibration, conformal_threshold, track_scores
 from .perception import horizon_periods
 from .tubes import START_FRAME, TubeLibrary, build_library_from, load_library, travel_axis_of
@@ -110,7 +110,8 @@ def fit_library(cfg: ScenarioConfig, demos, *, source: str = "", progress: bool 
 
 
 def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "extrapolate",
-                 cov_source: str = "displacement", successors=None, calibrate: bool | None = None) -> IntentModel:
+                 cov_source: str = "displacement", successors=None, calibrate: bool | None = None,
+                 speed: SpeedModel | None = None) -> IntentModel:
     """The recognizer of ``cfg`` on ``lib``: the config's window, successors and switch
     probability, and every parameter a refined library carries (its temperature, and its
     switch probability when it learned one; :func:`jaxrisk.intent.filter.library_intent_model`).
@@ -125,7 +126,10 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
     if (cfg.mismatch.enabled and cfg.simulated) if calibrate is None else calibrate:
         model = model.replace(mismatch=calibrate_mismatch(cfg, model))
     if i.longitudinal == "observed_speed":
-        model = model.replace(speed=fit_speed(cfg, lib))
+        if speed is None and not cfg.simulated:
+            raise ValueError(f"{cfg.name}: intent.longitudinal = 'observed_speed' on recorded tracks needs its "
+                             "along-road spread fitted on training tracks (jaxrisk evaluate --train-tracks/--split)")
+        model = model.replace(speed=fit_speed(cfg, lib) if speed is None else speed)
     return model
 
 
@@ -134,7 +138,9 @@ def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary) -> SpeedModel:
     demonstration drivers (``experiment.demo_seed``, the tubes' own), each continued h steps."""
     e, h = cfg.experiment, horizon_periods(cfg)
     demos, tracks = demonstration_rollouts(cfg, e.demo_seed, e.demos_per_maneuver, h)
-    return fit_speed_model(lib, tracks, demos.lengths, demos.maneuver, cfg.intent.window, h)
+    obs, future, pair = track_windows(tracks, demos.lengths, cfg.intent.window, h)
+    label = np.broadcast_to(demos.maneuver[:, None], pair.shape)
+    return fit_speed_model(lib, obs[pair], future[pair], label[pair])
 
 
 def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:

@@ -77,33 +77,43 @@ def speed_futures(lib: TubeLibrary, speed: SpeedModel, disp, cov):
     return lateral[..., None] * n, new_cov
 
 
-def fit_speed_model(lib: TubeLibrary, tracks, lengths, maneuver, window: int, horizon: int) -> SpeedModel:
-    """Residual statistics of the observed speed on training tracks (host-side, NumPy).
+def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None) -> SpeedModel:
+    """Residual statistics of the observed speed on training windows (host-side, NumPy).
 
-    tracks (N, w - 1 + T + h, 2): the w - 1 points before each demonstration's start, then the
-    demonstration continued at least h steps past ``lengths`` (N,) (the layout of
-    :func:`jaxrisk.world.demos.demonstration_rollouts`); maneuver (N,). Window k of track n is
-    ``tracks[n, k:k + w]``, k < lengths[n]; its future the next h points. Every maneuver needs a
-    window."""
+    obs (N, w, 2) windows, newest last; future (N, h, 2) the positions 1..h steps after each;
+    label (N,) maneuver; future_mask (N, h) bool, False where a future step is padding (None:
+    all real), as in :class:`jaxrisk.intent.windows.Windows`. Every (maneuver, step) needs an
+    observed future."""
     u, _ = (np.asarray(a, np.float64) for a in _axes(lib, jnp.float32))
-    tracks = np.asarray(tracks, np.float64)
-    lengths, maneuver = np.asarray(lengths), np.asarray(maneuver)
-    along = tracks @ u                                                     # (N, T')
-    k = np.arange(int(lengths.max()))
-    if along.shape[1] < k[-1] + window + horizon:
-        raise ValueError(f"tracks of {along.shape[1]} points are too short for windows up to k = {k[-1]} "
-                         f"with w = {window} and h = {horizon}")
-    newest = along[:, k + window - 1]                                      # (N, K)
-    v_dt = newest - along[:, k + window - 2]
-    t = np.arange(1, horizon + 1)
-    future = along[:, (k + window - 1)[:, None] + t[None, :]]             # (N, K, h)
-    resid = future - newest[..., None] - v_dt[..., None] * t
-    pair = k[None, :] < lengths[:, None]
-    var, count = np.zeros((lib.num_maneuvers, horizon)), np.zeros(lib.num_maneuvers, np.int64)
+    obs, future, label = np.asarray(obs, np.float64), np.asarray(future, np.float64), np.asarray(label)
+    mask = np.ones(future.shape[:2], bool) if future_mask is None else np.asarray(future_mask, bool)
+    newest = obs[:, -1] @ u                                                # (N,)
+    v_dt = newest - obs[:, -2] @ u
+    t = np.arange(1, future.shape[1] + 1)
+    resid = future @ u - newest[:, None] - v_dt[:, None] * t               # (N, h)
+    var = np.zeros((lib.num_maneuvers, len(t)))
     for m in range(lib.num_maneuvers):
-        sel = pair & (maneuver[:, None] == m)
-        count[m] = int(sel.sum())
-        if count[m] == 0:
-            raise ValueError(f"no training window of maneuver {lib.names[m]!r} to fit its along-road spread")
-        var[m] = np.mean(resid[sel] ** 2, axis=0)
-    return SpeedModel(along_var=jnp.asarray(var + lib.cov_floor, jnp.float32), windows=jnp.asarray(count, jnp.int32))
+        sel = mask & (label == m)[:, None]
+        count = sel.sum(0)
+        if not count.all():
+            raise ValueError(f"no training window of maneuver {lib.names[m]!r} with a future "
+                             f"{int(np.argmin(count)) + 1} steps ahead to fit its along-road spread")
+        var[m] = np.sum(np.where(sel, resid, 0.0) ** 2, 0) / count
+    windows = np.array([int((label == m).sum()) for m in range(lib.num_maneuvers)])
+    return SpeedModel(along_var=jnp.asarray(var + lib.cov_floor, jnp.float32), windows=jnp.asarray(windows, jnp.int32))
+
+
+def track_windows(tracks, lengths, window: int, horizon: int):
+    """(obs (N, K, w, 2), future (N, K, h, 2), pair (N, K) bool): window k of track n is
+    ``tracks[n, k:k + w]`` and its future the next h points, for k < lengths[n] (K the
+    longest). tracks (N, w - 1 + T + h, 2) hold w - 1 points before each demonstration's start,
+    then the demonstration continued at least h steps past its length (the layout of
+    :func:`jaxrisk.world.demos.demonstration_rollouts`)."""
+    tracks, lengths = np.asarray(tracks), np.asarray(lengths)
+    k = np.arange(int(lengths.max()))
+    if tracks.shape[1] < k[-1] + window + horizon:
+        raise ValueError(f"tracks of {tracks.shape[1]} points are too short for windows up to k = {k[-1]} "
+                         f"with w = {window} and h = {horizon}")
+    obs = tracks[:, k[:, None] + np.arange(window)]
+    future = tracks[:, (k + window - 1)[:, None] + np.arange(1, horizon + 1)]
+    return obs, future, k[None, :] < lengths[:, None]
