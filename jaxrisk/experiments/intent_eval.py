@@ -28,7 +28,10 @@ world demonstrations drawn with ``experiment.demo_seed``:
   the two is the baseline (``cv_best_fde_m``). Every scheme is run and the difference is reported.
   ``longitudinal``: the held-out scores of both along-road models (``intent.longitudinal``,
   :mod:`jaxrisk.intent.longitudinal`) where both apply (cruise frame, simulated world); every
-  other number, the paper protocol's included, is the configured model's.
+  other held-out number is the configured model's. The paper protocol scores the tubes' own
+  along-road motion: its trajectories are independent per-clock draws from the tubes, whose
+  point-to-point steps are not a velocity (``observed_speed_end_displacement_error_m`` is the
+  observed-speed model's end error on them, for the record).
 
     jaxrisk intent --config configs/left_turn.toml --out results/left_turn
 """
@@ -210,11 +213,16 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     # Sigma[M][i+t]; its test trajectories are independent per-clock draws, which that
     # likelihood models exactly. Our default (displacement covariances) is reported beside.
     tests = PAPER_TESTS.get(cfg.name, 1000) if paper_tests is None else paper_tests
+    # Its trajectories are independent per-clock draws, with no velocity to observe: it scores the
+    # tubes' own along-road motion, and the observed-speed model's end error is reported beside.
     paper_model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, "marginal")
-    paper_model = paper_model.replace(speed=model.speed)
     paper = paper_protocol(cfg, paper_model, jax.random.fold_in(key, 0), tests, "marginal")
     paper["likelihood_cov"] = paper["prediction_cov"] = "marginal"
-    paper["default_model"] = paper_protocol(cfg, model, jax.random.fold_in(key, 0), tests)
+    paper["default_model"] = paper_protocol(cfg, model.replace(speed=None), jax.random.fold_in(key, 0), tests)
+    if speed is not None:
+        paper["observed_speed_end_displacement_error_m"] = paper_protocol(
+            cfg, paper_model.replace(speed=speed), jax.random.fold_in(key, 0), tests,
+            "marginal")["end_displacement_error_m"]
     schemes = heldout_protocol(cfg, model, jax.random.fold_in(key, 1), tracks, lengths, maneuver)
     heldout = dict(schemes[i.scheme])
     heldout["scheme_comparison"] = {
