@@ -339,6 +339,7 @@ def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL) 
               "stronger | Brier | NLL |",
               "|---|---|---|---|---|---|---|---|---|"]
     anchors = {"left_turn": (96.19, 2.02), "lane_change": (98.5, 2.23)}
+    along = []
     for name in CONFIGS:
         d = json.loads((out / name / "intent.json").read_text())
         p, h = d["paper_protocol"], d["heldout_protocol"]
@@ -346,6 +347,11 @@ def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL) 
         lines.append(f"| {name} | {_pct(p['accuracy'])} ({a[0]}) | {p['end_displacement_error_m']:.2f} ({a[1]}) | "
                      f"{_pct(h['accuracy'])} | {h['fde_m']:.2f} | {h['cv_fde_m']:.2f} / {h['cv_smoothed_fde_m']:.2f} | "
                      f"{_pct(h['fde_reduction_vs_best_cv'])} % | {h['brier']:.3f} | {h['nll']:.2f} |")
+        if "longitudinal" in h:
+            along.append(f"{name}, held-out, by along-road model (configured: {d['settings']['longitudinal']}): "
+                         + "; ".join(f"{k} FDE {v['fde_m']:.2f} m, NLL {v['nll']:.2f}"
+                                     for k, v in h["longitudinal"].items()) + ".")
+    lines += [""] + along if along else []
     lines += ["", "## Table 1", ""]
     for name in CONFIGS:
         lines += _table1(out, name)

@@ -19,8 +19,8 @@ from .perception import horizon_periods
 from .tubes import START_FRAME, TubeLibrary, build_library_from, load_library, travel_axis_of
 from .windows import TrackSplit, split_tracks
 
-__all__ = ["calibrate_mismatch", "fit_speed", "check_library_frame", "check_tracks_frame", "default_frame", "demos_from_tracks",
-           "fit_library", "horizon_periods", "intent_model", "library_for",
+__all__ = ["calibrate_mismatch", "check_library_frame", "check_tracks_frame", "default_frame", "demos_from_tracks",
+           "fit_library", "fit_speed", "horizon_periods", "intent_model", "library_for",
            "library_from_tracks", "read_config_tracks", "scenario_travel_axis", "split_track_set"]
 
 SCENARIO_TRAVEL = {"left_turn": (0.0, -1.0), "lane_change": (1.0, 0.0)}
