@@ -182,9 +182,14 @@ def training_speed(cfg: ScenarioConfig, lib: TubeLibrary, train: TrackSet | None
     if train is None:
         raise ValueError("intent.longitudinal = 'observed_speed' fits its along-road spread on the "
                          "training tracks: give --train-tracks or --split")
-    labelled = np.flatnonzero(train.demos.maneuver >= 0)
-    win = make_windows(train.demos.subset(labelled), cfg.intent.window, horizon_periods(cfg), cfg.recorded.stride)
+    win = training_windows(cfg, train)
     return fit_speed_model(lib, win.obs, win.future, win.label, win.future_mask)
+
+
+def training_windows(cfg: ScenarioConfig, train: TrackSet) -> Windows:
+    """The windows of the labelled training tracks, cut as the test tracks are."""
+    labelled = np.flatnonzero(train.demos.maneuver >= 0)
+    return make_windows(train.demos.subset(labelled), cfg.intent.window, horizon_periods(cfg), cfg.recorded.stride)
 
 
 def threshold_baseline(cfg: ScenarioConfig, train: TrackSet | None, names) -> dict:
@@ -197,9 +202,7 @@ def threshold_baseline(cfg: ScenarioConfig, train: TrackSet | None, names) -> di
     if train.demos.frame != TrackFrame.ROAD:
         return {"fitted": False, "reason": f"needs road-frame tracks, the training tracks are in "
                 f"frame {train.demos.frame!r}"}
-    labelled = np.flatnonzero(train.demos.maneuver >= 0)
-    w, h = cfg.intent.window, horizon_periods(cfg)
-    win = make_windows(train.demos.subset(labelled), w, h, cfg.recorded.stride)
+    win = training_windows(cfg, train)
     keep, left, right = (names.index(n) for n in LANE_NAMES)
     speed = real_eval.lateral_speed(win.obs, cfg.world.control_period_s)
     theta = real_eval.fit_threshold(speed, win.label, cfg.recorded.threshold_candidates,

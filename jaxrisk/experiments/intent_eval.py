@@ -229,14 +229,12 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
         s: {k: schemes[s][k] for k in ("accuracy", "ade_m", "fde_m", "nll", "brier")}
         for s in flt.SCHEMES}
     if speed is not None:
-        def scored(sm):
-            if sm is model.speed:
-                return schemes[i.scheme]
-            return heldout_protocol(cfg, model.replace(speed=sm), jax.random.fold_in(key, 1), tracks, lengths,
-                                    maneuver, schemes=(i.scheme,))[i.scheme]
-
+        other = next(name for name in along if name != i.longitudinal)
+        scored = {i.longitudinal: schemes[i.scheme],
+                  other: heldout_protocol(cfg, model.replace(speed=along[other]), jax.random.fold_in(key, 1), tracks,
+                                          lengths, maneuver, schemes=(i.scheme,))[i.scheme]}
         keep = ("accuracy", "brier", "ade_m", "fde_m", "min_fde_m", "nll", "cv_best_fde_m")
-        heldout["longitudinal"] = {name: {k: scored(sm)[k] for k in keep} for name, sm in along.items()}
+        heldout["longitudinal"] = {name: {k: scored[name][k] for k in keep} for name in along}
     heldout["fde_reduction_vs_cv"] = 1.0 - heldout["fde_m"] / heldout["cv_fde_m"]
     heldout["fde_reduction_vs_best_cv"] = 1.0 - heldout["fde_m"] / heldout["cv_best_fde_m"]
     return IntentEvaluation(

@@ -55,11 +55,17 @@ def observed_speed(lib: TubeLibrary, window) -> jax.Array:
     return jnp.dot(window[-1] - window[-2], u) / lib.control_period
 
 
+def along_motion(lib: TubeLibrary, speed, horizon: int) -> jax.Array:
+    """(h, 2) u v t dt at t = 1..h: motion at speed v () along the library's cruise axis u
+    (zeros in the start frame)."""
+    steps = jnp.arange(1, horizon + 1, dtype=speed.dtype) * lib.control_period
+    return speed * steps[:, None] * jnp.asarray(lib.cruise_axis, speed.dtype)
+
+
 def speed_motion(lib: TubeLibrary, window, horizon: int) -> jax.Array:
-    """(h, 2) u v t dt at t = 1..h with v :func:`observed_speed`: the along-road motion every
+    """(h, 2) :func:`along_motion` at the :func:`observed_speed`: the along-road motion every
     branch of the agent adds to its lateral displacement."""
-    steps = jnp.arange(1, horizon + 1, dtype=window.dtype) * lib.control_period
-    return observed_speed(lib, window) * steps[:, None] * _axes(lib, window.dtype)[0]
+    return along_motion(lib, observed_speed(lib, window), horizon)
 
 
 def speed_futures(lib: TubeLibrary, speed: SpeedModel, disp, cov):

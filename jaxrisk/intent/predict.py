@@ -129,9 +129,7 @@ def cruise_motion(lib: TubeLibrary, window, horizon: int) -> jax.Array:
     """(h, 2) what the cruise frame takes out of a prediction: u v t dt at t = 1..h, with v the
     window's mean speed along the cruise axis u (zeros in the start frame;
     :func:`jaxrisk.intent.tubes.cruise_frame`). Add it to every branch's displacement."""
-    speed = cruise_frame(lib, window)[1]
-    steps = jnp.arange(1, horizon + 1, dtype=window.dtype) * lib.control_period
-    return speed * steps[:, None] * jnp.asarray(lib.cruise_axis, window.dtype)
+    return longitudinal.along_motion(lib, cruise_frame(lib, window)[1], horizon)
 
 
 def future_tables(model: IntentModel, horizon: int, cov_mode: str = "displacement"
