@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxrisk.intent import filter as flt
 from jaxrisk.intent import predict as pr
@@ -99,6 +101,31 @@ def test_pruning_accounts_for_all_mass(lib, model):
         np.testing.assert_allclose(float(pred.pruned_mass), 1.0 - kept.sum(), atol=TOL)
         assert np.all(np.asarray(pred.prob)[~np.asarray(pred.valid)] == 0.0)
         pred.validate()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(3, 60), st.sampled_from([0.0, 1e-4, 1e-2, 0.3]),
+       st.sampled_from([1, 5, 32, 80]), st.booleans())
+def test_select_branches_matches_a_stable_sort(seed, n, eps, cap, ties):
+    """Against NumPy: the top states by probability (ties to the lower index, as lax.top_k),
+    those >= eps and always the first; other slots hold the first state with prob 0."""
+    rng = np.random.default_rng(seed)
+    logits = rng.normal(0, rng.uniform(0.1, 6.0), n)
+    if ties:  # few distinct values, some states impossible
+        logits = np.round(logits)
+        logits[rng.random(n) < 0.3] = -np.inf
+    logits[rng.integers(n)] = max(logits.max(), 0.0)  # at least one possible state
+    log_post = (logits - np.log(np.exp(logits).sum())).astype(np.float32)
+    idx, prob, valid, pruned = (np.asarray(a) for a in pr.select_branches(jnp.asarray(log_post), eps, cap))
+    order = np.argsort(-log_post, kind="stable")[: min(cap, n)]
+    top = np.exp(log_post[order].astype(np.float64))
+    keep = (top >= np.float32(eps)) | (np.arange(order.size) == 0)
+    expected_valid = np.pad(keep, (0, cap - order.size))
+    np.testing.assert_array_equal(valid, expected_valid)
+    np.testing.assert_array_equal(idx[valid], order[keep])
+    assert np.all(idx[~valid] == order[0]) and np.all(prob[~valid] == 0.0)
+    np.testing.assert_allclose(prob[valid], top[keep], rtol=1e-5)
+    np.testing.assert_allclose(pruned, max(1.0 - top[keep].sum(), 0.0), atol=1e-5)
 
 
 def test_validate_names_the_broken_invariant(lib, model):
