@@ -209,7 +209,9 @@ def test_oracle_plans_on_each_agents_true_maneuver(left_turn_cfg, lt_model):
     live = log.action >= 0  # (B, T)
     probs = log.maneuver_probs[live]  # (steps, n, M)
     truth = np.repeat(log.agent_maneuver[:, None], log.action.shape[1], axis=1)[live]
-    np.testing.assert_allclose(probs.max(axis=-1), 1.0, atol=1e-6)
+    # exp(logsumexp) of a maneuver's clocks in float32: about L = 56 roundings of 6e-8 each
+    # (1.8e-6 was seen on one machine, below 1e-6 on another).
+    np.testing.assert_allclose(probs.max(axis=-1), 1.0, atol=1e-5)
     np.testing.assert_array_equal(probs.argmax(axis=-1), truth)
     assert len(set(log.agent_maneuver[:, 0])) == 2  # both maneuvers occur in these trials
 

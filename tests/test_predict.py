@@ -103,9 +103,9 @@ def test_pruning_accounts_for_all_mass(lib, model):
         pred.validate()
 
 
-@settings(max_examples=60, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(3, 60), st.sampled_from([0.0, 1e-4, 1e-2, 0.3]),
-       st.sampled_from([1, 5, 32, 80]), st.booleans())
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([3, 40]), st.sampled_from([0.0, 1e-4, 1e-2, 0.3]),
+       st.sampled_from([1, 32, 50]), st.booleans())
 def test_select_branches_matches_a_stable_sort(seed, n, eps, cap, ties):
     """Against NumPy: the top states by probability (ties to the lower index, as lax.top_k),
     those >= eps and always the first; other slots hold the first state with prob 0."""

@@ -106,20 +106,25 @@ def plot_scenario(cfg: ScenarioConfig, demos: Demonstrations, out: str | Path, s
 
 
 def plot_risk_sweep(sweep: dict, out: str | Path) -> None:
+    """Success, completion time and near-collision rate against the risk bound; the paper's
+    Fig. 5 (``sweep["paper_fig5"]``, the left turn's) is drawn beside when the sweep carries it."""
     rows = sweep["rows"]
+    paper = sweep.get("paper_fig5")
     bounds = np.array([r["risk_bound"] for r in rows])
     fig, (ax_s, ax_t, ax_c) = plt.subplots(1, 3, figsize=(15, 4.4))
     succ = np.array([100 * r["success_rate"] for r in rows])
     ci = np.array([[100 * c for c in r["success_ci95"]] for r in rows])
     ax_s.errorbar(bounds, succ, yerr=[succ - ci[:, 0], ci[:, 1] - succ], fmt="o-", capsize=3, label="jaxrisk (95 % CI)")
-    ax_s.plot(PAPER_FIG5["risk_bound"], PAPER_FIG5["success_pct"], "k:s", label="paper Fig. 5")
+    if paper:
+        ax_s.plot(paper["risk_bound"], paper["success_pct"], "k:s", label="paper Fig. 5")
     ax_s.set_ylabel("success rate [%]")
     t = [r["completion_time_s"] for r in rows]
     mean = np.array([x["mean"] if x["mean"] is not None else np.nan for x in t])
     lo = np.array([x["ci95"][0] if x["ci95"] else np.nan for x in t])
     hi = np.array([x["ci95"][1] if x["ci95"] else np.nan for x in t])
     ax_t.errorbar(bounds, mean, yerr=[mean - lo, hi - mean], fmt="o-", capsize=3, label="jaxrisk (95 % CI of mean)")
-    ax_t.plot(PAPER_FIG5["risk_bound"], PAPER_FIG5["completion_s"], "k:s", label="paper Fig. 5")
+    if paper:
+        ax_t.plot(paper["risk_bound"], paper["completion_s"], "k:s", label="paper Fig. 5")
     ax_t.set_ylabel("completion time of successful trials [s]")
     col = np.array([r["collision_rate"] for r in rows])
     cci = np.array(([r["collision_ci95"] for r in rows]))

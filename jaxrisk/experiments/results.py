@@ -151,7 +151,7 @@ class RiskSweepResult(JsonRecord):
     trials: int
     seed: int
     rows: list[RowSummary]
-    paper_fig5: dict
+    paper_fig5: dict | None  # the paper's Fig. 5 (left turn only)
     monotone: dict
     calibration: list[Calibration]
     wall_time_s: float

@@ -269,7 +269,8 @@ def run_risk_sweep(cfg, model, bounds: list[float], *, trials: int, seed: int, o
                     backend=backend)
     rows = res.rows
     sweep = RiskSweepResult(
-        scenario=res.scenario, trials=trials, seed=seed, rows=rows, paper_fig5=PAPER_FIG5,
+        scenario=res.scenario, trials=trials, seed=seed, rows=rows,
+        paper_fig5=PAPER_FIG5 if cfg.kind == "left_turn" else None,  # the paper's Fig. 5 is the left turn
         monotone={
             "success_decreasing": monotone_within_intervals([r.success_rate for r in rows],
                                                             [r.success_ci95 for r in rows], False),

@@ -264,16 +264,16 @@ def select_branches(log_post, eps: float = 1e-4, max_branches: int = 32):
     # A margin below log(eps), so that no state whose exp rounds up to eps is cut.
     cut = jnp.minimum(jnp.log(jnp.asarray(eps, flat.dtype)) - 0.01, jnp.max(flat))
     top_log, idx = jax.lax.top_k(jnp.where(flat >= cut, flat, -jnp.inf), k)
-    # The barrier keeps XLA from fusing the top-k's outputs into their consumers, which makes
-    # it lower the top-k as a full sort (15 times slower here).
-    top_log, idx = jax.lax.optimization_barrier((top_log, idx))
     top = jnp.exp(top_log)
     keep = (top >= eps) | (jnp.arange(k) == 0)
     kept = jnp.where(keep, top, 0.0)
-    idx = jnp.where(keep, idx, idx[0])
+    # The most likely state as argmax (ties to the lower index, as top_k's first slot): slicing
+    # top_k's output instead makes XLA lower the top-k as a full sort (15 times slower here).
+    first = jnp.argmax(flat).astype(idx.dtype)
+    idx = jnp.where(keep, idx, first)
     pruned_mass = jnp.maximum(jnp.exp(logsumexp(log_post)) - jnp.sum(kept), 0.0)
     pad = max_branches - k
-    idx = jnp.concatenate([idx, jnp.full((pad,), idx[0], idx.dtype)])
+    idx = jnp.concatenate([idx, jnp.full((pad,), first, idx.dtype)])
     return (idx.astype(jnp.int32), jnp.pad(kept, (0, pad)),
             jnp.pad(keep, (0, pad)), pruned_mass)
 
