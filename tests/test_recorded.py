@@ -257,6 +257,17 @@ def test_evaluate_command_and_one_set_of_windows(fitted, files, tmp_path):
     assert res["accuracy"] == pytest.approx(np.mean(pred == win.label[full]))
     assert np.asarray(res["confusion"]).sum() == res["windows"]
     assert res["cv_fde_m"] == pytest.approx(np.asarray(o.err_cv, np.float64)[full, -1].mean(), rel=1e-6)
+    cv_end = np.asarray(o.err_cv, np.float64)[full, -1]
+    for m, name in enumerate(res["settings"]["maneuvers"]):  # per true maneuver, by hand
+        k = win.label[full] == m
+        row = res["fde_by_maneuver"][name]
+        assert row["windows"] == int(k.sum())
+        if k.any():
+            assert row["fde_m"] == pytest.approx(err[k, -1].mean(), rel=1e-6)
+            assert row["cv_fde_m"] == pytest.approx(cv_end[k].mean(), rel=1e-6)
+            assert row["ratio_to_best_cv"] == pytest.approx(
+                row["fde_m"] / min(row["cv_fde_m"], row["cv_smoothed_fde_m"]))
+    assert sum(r["windows"] for r in res["fde_by_maneuver"].values()) == res["windows"]
     assert res["threshold"]["fitted"] and res["threshold_balanced_accuracy"] is not None
     ev_curve = res["accuracy_by_time"]["relative_to_event"]
     assert res["accuracy_by_time"]["events"]["annotated"] == 6 and ev_curve["t_s"]

@@ -271,6 +271,7 @@ def evaluate_tracks(cfg: ScenarioConfig, lib: TubeLibrary, test: TrackSet,
         "threshold_accuracy": None, "threshold_balanced_accuracy": None,
     }
     result["fde_reduction_vs_cv"] = 1.0 - result["fde_m"] / result["cv_fde_m"] if result["cv_fde_m"] else None
+    result["fde_by_maneuver"] = fde_by_maneuver(err[full, -1], cv[full, -1], cv_s[full, -1], label[full], names)
     if pred_thr is not None:
         thr = _classes(pred_thr[full], label[full], names)
         result.update(threshold_accuracy=thr["accuracy"],
@@ -326,12 +327,31 @@ def evaluate_tracks(cfg: ScenarioConfig, lib: TubeLibrary, test: TrackSet,
     return result
 
 
+def fde_by_maneuver(fde, cv_fde, cv_smoothed_fde, label, names) -> dict:
+    """Mean end errors (m) per true maneuver of the scored windows: the predictor's, both
+    constant-velocity baselines', and the predictor's over the stronger (lower) of the two
+    (``ratio_to_best_cv``; None without windows). fde, cv_fde, cv_smoothed_fde, label: (N,)."""
+    out = {}
+    for m, name in enumerate(names):
+        k = label == m
+        if not k.any():
+            out[name] = {"windows": 0, "fde_m": None, "cv_fde_m": None, "cv_smoothed_fde_m": None,
+                         "ratio_to_best_cv": None}
+            continue
+        row = {"windows": int(k.sum()), "fde_m": float(fde[k].mean()), "cv_fde_m": float(cv_fde[k].mean()),
+               "cv_smoothed_fde_m": float(cv_smoothed_fde[k].mean())}
+        row["ratio_to_best_cv"] = row["fde_m"] / min(row["cv_fde_m"], row["cv_smoothed_fde_m"])
+        out[name] = row
+    return out
+
+
 def _fmt(v, spec=".3f") -> str:
     return "-" if v is None else format(v, spec)
 
 
 def markdown(result: dict) -> str:
-    """eval.md: the headline table, the per-maneuver recall and the partial-horizon errors."""
+    """eval.md: the headline table, the per-maneuver recall and end errors, and the
+    partial-horizon errors."""
     r, d = result, result["data"]
     names = r["settings"]["maneuvers"]
     lines = [f"# Evaluation on {d['test_tracks']}", "",
@@ -351,6 +371,11 @@ def markdown(result: dict) -> str:
               "| tubes | " + " | ".join(_fmt(r["recall"][n]) for n in names) + " |"]
     if r.get("threshold_recall"):
         lines.append("| threshold | " + " | ".join(_fmt(r["threshold_recall"][n]) for n in names) + " |")
+    lines += ["", "| true maneuver | windows | FDE m | CV FDE m (last two points / window mean) | FDE / stronger CV |",
+              "|---|---|---|---|---|"]
+    for name, row in r["fde_by_maneuver"].items():
+        lines.append(f"| {name} | {row['windows']} | {_fmt(row['fde_m'], '.2f')} | {_fmt(row['cv_fde_m'], '.2f')} / "
+                     f"{_fmt(row['cv_smoothed_fde_m'], '.2f')} | {_fmt(row['ratio_to_best_cv'], '.2f')} |")
     p = r["partial_horizon"]
     lines += ["", f"Partial-horizon windows (apart): {p['windows']}; tubes ADE "
               f"{_fmt(p['tubes']['ade_m'], '.2f')} m, error at the last recorded step "
