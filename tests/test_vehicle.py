@@ -297,6 +297,30 @@ def test_exact_no_worse_than_rao_star_and_both_within_bound(size, delta):
             assert cost == pytest.approx(result.cost, abs=COST_TOL) and er == pytest.approx(result.exec_risk, abs=PROB_TOL)
 
 
+class WithoutLeafSums(VehicleProblem):
+    """The same problem seen through the generic ``CCProblem`` methods only."""
+
+    terminal_outcome_sums = None
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 3), st.integers(1, 3), st.integers(0, 2**31 - 1), st.sampled_from([0.0, 1e-3, 0.05]),
+       st.sampled_from([0.001, 0.05, 1.0]))
+def test_terminal_outcome_sums_change_no_search(n, H, seed, epsilon, delta):
+    """RAO* with VehicleProblem's fast path at depth H - 1 gives the generic search's result bit
+    for bit: policy, cost, execution risk, expansions, evaluations and the pruned mass."""
+    model = BranchModel(np.random.default_rng(seed), n, len(COSTS), 3, H)
+    tables = model.tables()
+    kwargs = dict(action_costs=COSTS, decision_s=DECISION_S, goal_s=model.ego_s0 + 0.75 * H * V_MAX * DECISION_S,
+                  max_speed=V_MAX, num_maneuvers=3, epsilon=epsilon)
+    fast, slow = VehicleProblem(tables, **kwargs), WithoutLeafSums(tables, **kwargs)
+    a, b = rao_star(fast, delta), rao_star(slow, delta)
+    assert (a.feasible, a.action, a.policy, a.cost, a.exec_risk, a.status) == \
+        (b.feasible, b.action, b.policy, b.cost, b.exec_risk, b.status)
+    assert (a.nodes_expanded, a.node_evaluations) == (b.nodes_expanded, b.node_evaluations)
+    assert fast.pruned_mass == slow.pruned_mass
+
+
 def test_invalid_tables_are_rejected():
     m = BranchModel(np.random.default_rng(1), 1, 2, 2, 2)
     t = m.tables()

@@ -70,6 +70,13 @@ class CCProblem(Protocol):
         """True where the horizon ends or execution stops (a node with no actions is terminal too)."""
         ...
 
+    # Optional (RAO* uses it where a problem has it):
+    #   terminal_outcome_sums(node, action) -> (count, missing, sum_i p_i r(b_i), sum_i p_i h(b_i))
+    # over the outcomes of (node, action) when every one of them is terminal, else None: the
+    # number of outcomes with p > 0, the missing mass and the two sums exactly as
+    # ``checked_outcomes``, ``risk`` and ``heuristic`` would give them, summed left to right in
+    # ``outcomes``' order (so a search finds the same policy, bit for bit, with or without it).
+
 
 class SearchResult(NamedTuple):
     """Outcome of a chance-constrained solve (host-side Python values, not arrays).

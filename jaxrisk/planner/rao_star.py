@@ -162,7 +162,18 @@ class _RaoStar:
             return
         self.guard.expanding(node.key)
         node.expanded = True
+        leaf_sums = getattr(self.problem, "terminal_outcome_sums", None)
         for index, action in enumerate(actions):
+            fast = leaf_sums(node.key, action) if leaf_sums is not None else None
+            if fast is not None:
+                # The problem summed its all-terminal outcomes itself (``terminal_outcome_sums``).
+                count, missing, weighted, value = fast
+                edge = _Edge(node, index, action, action_cost(self.problem, node.key, action), missing, ())
+                self.evaluations += count
+                edge.leaf_sums = (weighted, value)
+                if combine_risk(node.risk, missing, weighted) <= bound:
+                    node.edges.append(edge)
+                continue
             probs, keys, missing = checked_outcomes(self.problem, node.key, action)
             edge = _Edge(node, index, action, action_cost(self.problem, node.key, action), missing, probs)
             if all(self.problem.is_terminal(key) for key in keys):

@@ -218,6 +218,36 @@ class VehicleProblem:
             out.append((p / kept, child))
         return out
 
+    def terminal_outcome_sums(self, node, action):
+        """The optional ``CCProblem`` fast path at depth H - 1 (None above it): ``outcomes``'
+        enumeration without building the children, their risks summed as ``risk`` would give them
+        (1 - the product of the agents' no-near-collision factors) and their common heuristic.
+        The ``epsilon`` pruning and ``pruned_mass`` are ``outcomes``'; the float operations are
+        the same, in the same order (tests/test_search.py checks the searches agree bit for bit)."""
+        d, e, g = node
+        if d + 1 < self.H:
+            return None
+        q = e * self.A + action
+        eps = self.epsilon
+        partial = [(1.0, 1.0)]
+        for j in range(self.n):
+            kids = self._agent_children(d, q, j, g[j])
+            partial = [(p * c, s * t) for p, s in partial for _, c, t in kids if p * c >= eps]
+        kept = sum(p for p, _ in partial)
+        if kept <= 0.0:
+            return 0, 1.0, 0.0, 0.0
+        self.pruned_mass = max(self.pruned_mass, 1.0 - kept)
+        h = self._heuristic[d + 1][q]
+        count, total, weighted, value = 0, 0, 0.0, 0.0
+        for p, s in partial:
+            p = p / kept
+            if p > 0.0:
+                count += 1
+                total += p
+                weighted += p * (1.0 - s)
+                value += p * h
+        return count, max(0.0, 1.0 - total), weighted, value
+
     def cost(self, node, action):
         return self.costs[action]
 
