@@ -223,7 +223,7 @@ class VehicleProblem:
         enumeration without building the children, their risks summed as ``risk`` would give them
         (1 - the product of the agents' no-near-collision factors) and their common heuristic.
         The ``epsilon`` pruning and ``pruned_mass`` are ``outcomes``'; the float operations are
-        the same, in the same order (tests/test_search.py checks the searches agree bit for bit)."""
+        the same, in the same order (tests/test_vehicle.py checks the searches agree bit for bit)."""
         d, e, g = node
         if d + 1 < self.H:
             return None
