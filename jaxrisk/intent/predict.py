@@ -249,32 +249,18 @@ def select_branches(log_post, eps: float = 1e-4, max_branches: int = 32):
 
     log_post (M, L) -> (idx (S,) int32 flat state index m * L + i, prob (S,), valid (S,) bool,
     pruned_mass ()). The top-S states by probability (lax.top_k, decreasing) with
-    prob >= eps survive, and always the most likely one; the other slots (``valid`` False,
-    prob 0) hold the most likely state's index. pruned_mass is the total posterior mass minus
-    the kept mass (clipped at 0).
-
-    The states well below eps are set to -inf before the top-k: XLA's CPU top-k is a partial
-    sort whose cost grows with the number of candidates that compete for a slot (on a
-    concentrated posterior 1000 x 3 agents take 2 ms instead of 11), and the kept slots and
-    their order are the same.
+    prob >= eps survive, and always the most likely one; padding repeats the last index with
+    prob 0. pruned_mass is the total posterior mass minus the kept mass (clipped at 0).
     """
     num_states = log_post.size
     k = min(max_branches, num_states)
-    flat = log_post.reshape(num_states)
-    # A margin below log(eps), so that no state whose exp rounds up to eps is cut.
-    cut = jnp.minimum(jnp.log(jnp.asarray(eps, flat.dtype)) - 0.01, jnp.max(flat))
-    top_log, idx = jax.lax.top_k(jnp.where(flat >= cut, flat, -jnp.inf), k)
+    top_log, idx = jax.lax.top_k(log_post.reshape(num_states), k)
     top = jnp.exp(top_log)
     keep = (top >= eps) | (jnp.arange(k) == 0)
     kept = jnp.where(keep, top, 0.0)
-    # The most likely state as argmax (ties to the lower index, as top_k's first slot): slicing
-    # top_k's output instead makes XLA lower the top-k as a full sort (15 times slower here).
-    first = jnp.argmax(flat).astype(idx.dtype)
-    idx = jnp.where(keep, idx, first)
     pruned_mass = jnp.maximum(jnp.exp(logsumexp(log_post)) - jnp.sum(kept), 0.0)
     pad = max_branches - k
-    idx = jnp.concatenate([idx, jnp.full((pad,), first, idx.dtype)])
-    return (idx.astype(jnp.int32), jnp.pad(kept, (0, pad)),
+    return (jnp.pad(idx, (0, pad), mode="edge").astype(jnp.int32), jnp.pad(kept, (0, pad)),
             jnp.pad(keep, (0, pad)), pruned_mass)
 
 
