@@ -97,6 +97,8 @@ class _RaoStar:
         self.evaluations = 0
         self.heap = []
         self.pushes = 0
+        # The problem's own sums over all-terminal outcomes, where it has them (CCProblem).
+        self.terminal_sums = getattr(problem, "terminal_outcome_sums", None)
         self.root = self._new_node(problem.root, None, 1.0, 1.0, ())
         self._push(self.root)
 
@@ -162,35 +164,32 @@ class _RaoStar:
             return
         self.guard.expanding(node.key)
         node.expanded = True
-        leaf_sums = getattr(self.problem, "terminal_outcome_sums", None)
         for index, action in enumerate(actions):
-            fast = leaf_sums(node.key, action) if leaf_sums is not None else None
-            if fast is not None:
-                # The problem summed its all-terminal outcomes itself (``terminal_outcome_sums``).
-                count, missing, weighted, value = fast
+            summed = self.terminal_sums(node.key, action) if self.terminal_sums is not None else None
+            if summed is not None:
+                # All outcomes terminal, and the problem summed them itself: no children.
+                count, missing, weighted, value = summed
                 edge = _Edge(node, index, action, action_cost(self.problem, node.key, action), missing, ())
                 self.evaluations += count
                 edge.leaf_sums = (weighted, value)
-                if combine_risk(node.risk, missing, weighted) <= bound:
-                    node.edges.append(edge)
-                continue
-            probs, keys, missing = checked_outcomes(self.problem, node.key, action)
-            edge = _Edge(node, index, action, action_cost(self.problem, node.key, action), missing, probs)
-            if all(self.problem.is_terminal(key) for key in keys):
-                # The common case at the horizon: the children's values and risks are final, so
-                # only their sums are kept (same left-to-right sums as the backup would form).
-                weighted = value = 0.0
-                for p, key in zip(probs, keys):
-                    weighted += p * node_risk(self.problem, key)
-                    value += p * node_heuristic(self.problem, key)
-                self.evaluations += len(keys)
-                edge.leaf_sums = (weighted, value)
             else:
-                edge.children = [
-                    self._new_node(key, edge, p, node.reach * p, node.order + ((index, slot),))
-                    for slot, (p, key) in enumerate(zip(probs, keys))
-                ]
-                weighted = sum(p * c.er for p, c in zip(probs, edge.children))
+                probs, keys, missing = checked_outcomes(self.problem, node.key, action)
+                edge = _Edge(node, index, action, action_cost(self.problem, node.key, action), missing, probs)
+                if all(self.problem.is_terminal(key) for key in keys):
+                    # The common case at the horizon: the children's values and risks are final,
+                    # so only their sums are kept (same left-to-right sums as the backup would form).
+                    weighted = value = 0.0
+                    for p, key in zip(probs, keys):
+                        weighted += p * node_risk(self.problem, key)
+                        value += p * node_heuristic(self.problem, key)
+                    self.evaluations += len(keys)
+                    edge.leaf_sums = (weighted, value)
+                else:
+                    edge.children = [
+                        self._new_node(key, edge, p, node.reach * p, node.order + ((index, slot),))
+                        for slot, (p, key) in enumerate(zip(probs, keys))
+                    ]
+                    weighted = sum(p * c.er for p, c in zip(probs, edge.children))
             # Admissible er(b, a) already over the bound: RAO* discards the action for good.
             if combine_risk(node.risk, missing, weighted) <= bound:
                 node.edges.append(edge)
