@@ -144,7 +144,7 @@ class IntentConfig:
     max_branches: int = _f(16, 1, 4096)
     successors: tuple[str, ...] = ("forward", "hold")
     frame: TubeFrame = TubeFrame.START  # "cruise": lane change and recorded only
-    longitudinal: Longitudinal = Longitudinal.TUBE  # "observed_speed": cruise frame only
+    longitudinal: Longitudinal = Longitudinal.TUBE  # "observed_speed": cruise frame; "observed_pace": start frame
     medoid_sample: int = _f(512, 2, 1_000_000, doc="exact medoid up to this many "
                             "demonstrations of a maneuver, else the medoid of a seeded subset")
 
@@ -158,6 +158,7 @@ class MismatchConfig:
                                  doc="alpha: share of nominal windows flagged (split-conformal threshold)")
     calibration_seed: int = _f(3, 0, None, doc="world rollouts the threshold is calibrated on")
     calibration_per_maneuver: int = _f(100, 1, 100_000)
+    kinematic_support: bool = False  # a second test: speed, acceleration and place against the demonstrations'
     hold_s: float = _nonneg(1.0, "an agent stays flagged this long after its last flagged window")
     response: MismatchResponse = MismatchResponse.PHYSICS
     physics_weight: float = _f(0.5, 0.0, 1.0, lo_open=True, doc="mass of the constant-velocity branch")
@@ -390,9 +391,12 @@ def _validate(cfg: ScenarioConfig) -> None:
     i = cfg.intent
     _require(i.frame == "start" or cfg.kind == "lane_change",
              f"intent.frame = 'cruise' needs a straight road (kind lane_change or recorded), not {cfg.kind}")
-    _require(i.longitudinal == "tube" or i.frame == "cruise",
+    _require(i.longitudinal != "observed_speed" or i.frame == "cruise",
              f"intent.longitudinal = 'observed_speed' needs intent.frame = 'cruise' (a road axis to move "
              f"along), got {i.frame!r}")
+    _require(i.longitudinal != "observed_pace" or i.frame == "start",
+             f"intent.longitudinal = 'observed_pace' needs intent.frame = 'start' (tubes that carry the "
+             f"along-track motion), got {i.frame!r}")
     _require(cfg.risk.directions % 2 == 0,
              f"risk.directions = {cfg.risk.directions} must be even (the error estimate halves it)")
     h_steps = round(i.horizon_s / cfg.world.control_period_s)

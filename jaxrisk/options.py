@@ -43,10 +43,12 @@ class TubeFrame(Option):
 class Longitudinal(Option):
     """Along-road motion of a predicted branch (:mod:`jaxrisk.intent.longitudinal`): the tube's
     (cruise at the window's mean speed plus the tube's along-road deviation), or the agent's
-    own newest speed with the spread of its residuals on the training drivers."""
+    own newest speed with the spread of its residuals on the training drivers (cruise frame), or
+    the tube run at the agent's observed pace (start frame)."""
 
     TUBE = "tube"
     OBSERVED_SPEED = "observed_speed"
+    OBSERVED_PACE = "observed_pace"
 
 
 class TrackFrame(Option):

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxrisk.config import ConfigError, load_config, replace
+from jaxrisk.config import ConfigError, Range, load_config, replace
 from jaxrisk.intent import filter as flt
 from jaxrisk.intent import longitudinal as lo
 from jaxrisk.intent import predict as pr
@@ -144,3 +144,128 @@ def test_prediction_is_jittable_and_batched(lib):
     out = np.asarray(step(windows))
     one = np.asarray(pr.recognize(model, prior, windows[3], horizon=H, max_branches=4)[1].mean)
     np.testing.assert_allclose(out[3], one, atol=TOL)
+
+
+# --- the observed-pace model (start frame) ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def start_lib():
+    return clean_library(lengths=(12, 9, 12))
+
+
+def test_rate_one_block_is_the_tube_tables(start_lib):
+    tube = flt.make_intent_model(start_lib, W, successors=["curve", "hold", "east"])
+    paced = tube.replace(pace=lo.pace_model(start_lib, W))
+    k = (paced.pace.rates.shape[0] - 1) // 2
+    assert float(paced.pace.rates[k]) == 1.0
+    ft, fp = pr.future_tables(tube, H), pr.future_tables(paced, H)
+    m = start_lib.num_maneuvers
+    for name in ("maneuver", "disp", "chol"):
+        np.testing.assert_array_equal(np.asarray(getattr(fp, name))[k * m:(k + 1) * m], np.asarray(getattr(ft, name)))
+
+
+def brute_paced(lib, m, i, rate, horizon):
+    """NumPy reference inside one tube: clock i + rate t, tables interpolated linearly."""
+    mean, disp = np.asarray(lib.mean, np.float64)[m], np.asarray(lib.disp_cov, np.float64)[m]
+    clocks = i + rate * np.arange(1, horizon + 1)
+    lo_, f = np.floor(clocks).astype(int), (clocks - np.floor(clocks))[:, None]
+    d = mean[lo_] + f * (mean[lo_ + 1] - mean[lo_]) - mean[i]
+    cov = disp[i, lo_] + f[..., None] * (disp[i, lo_ + 1] - disp[i, lo_])
+    return d, cov
+
+
+def test_paced_branch_runs_at_the_observed_speed(start_lib):
+    """A window driving east at 3 m per clock against the east tube's 2: every east branch runs
+    its tube at the grid rate nearest 1.5 (the tube speeds by hand: 2 m per 0.2 s clock)."""
+    model = flt.make_intent_model(start_lib, W, successors=["curve", "hold", "east"])
+    model = model.replace(pace=lo.pace_model(start_lib, W))
+    np.testing.assert_allclose(np.asarray(model.pace.tube_speed)[0, :12], 10.0, rtol=0.05)
+    window = jnp.asarray(np.stack([np.arange(W) * 3.0, np.zeros(W)], -1) + 7.0, jnp.float32)
+    log_post = flt.filter_step(model, flt.uniform_log_prior(start_lib), window).log_post
+    br = pr.predict_branches(model, log_post, window, H, max_branches=8)
+    pred = br.dense(pr.future_tables(model, H))
+    rates = np.asarray(model.pace.rates)
+    state = np.asarray(br.state)
+    per_rate = start_lib.num_maneuvers * start_lib.max_length
+    checked = 0
+    for s in range(8):
+        r, rest = divmod(int(state[s]), per_rate)
+        m, i = divmod(rest, start_lib.max_length)
+        speed = float(np.asarray(model.pace.tube_speed)[m, i])
+        want_rate = rates[np.argmin(np.abs(np.log(rates) - np.log(15.0 / speed)))]
+        assert rates[r] == pytest.approx(want_rate)
+        if m != 0 or not np.asarray(br.valid)[s] or i + rates[r] * H >= start_lib.length[m] - 1:
+            continue   # other tubes and tube ends: the rate above, the motion in the next test
+        d, cov = brute_paced(start_lib, m, i, rates[r], H)
+        np.testing.assert_allclose(np.asarray(pred.mean)[s], np.asarray(window[-1]) + d, atol=TOL * 10)
+        c = np.asarray(pred.chol, np.float64)[s]
+        np.testing.assert_allclose(c @ np.swapaxes(c, -1, -2), cov, rtol=1e-4, atol=1e-6)
+        checked += 1
+    assert checked >= 1
+
+
+def test_paced_branch_finishes_its_tube_then_its_successor_at_the_same_rate(start_lib):
+    """Hand-solved: tube 'north' (9 clocks) at rate 2 from clock 5 reaches its end (clock 8) at
+    step 2 (clock 7 -> clamped 8), then enters its successor 'east' at clock 2 and runs on by 2."""
+    model = flt.make_intent_model(start_lib, W, successors=["east", "east", "east"])
+    rate = jnp.float32(2.0)
+    man, disp, _ = pr._rollout(start_lib, model.trans.successor, jnp.int32(1), jnp.int32(5), 4, "displacement", rate)
+    mean = np.asarray(start_lib.mean, np.float64)
+    north = mean[1, 8] - mean[1, 5]
+    want = [mean[1, 7] - mean[1, 5], north, north + mean[0, 2] - mean[0, 0], north + mean[0, 4] - mean[0, 0]]
+    np.testing.assert_array_equal(np.asarray(man), [1, 1, 0, 0])
+    np.testing.assert_allclose(np.asarray(disp), np.array(want), atol=TOL)
+
+
+def test_pace_is_one_when_stopped_and_clipped_at_the_grid_ends(start_lib):
+    pace = lo.pace_model(start_lib, W)
+    k = (pace.rates.shape[0] - 1) // 2
+    state = jnp.arange(3, dtype=jnp.int32)   # east clocks 0..2: tube speed 10 m/s
+    still = jnp.zeros((W, 2), jnp.float32)
+    fast = jnp.asarray(np.stack([np.arange(W) * 8.0, np.zeros(W)], -1), jnp.float32)   # 40 m/s: rate 4
+    np.testing.assert_array_equal(np.asarray(lo.pace_bins(pace, start_lib, still, state)), k)
+    np.testing.assert_array_equal(np.asarray(lo.pace_bins(pace, start_lib, fast, state)), 2 * k)
+    assert float(pace.rates[-1]) == pytest.approx(lo.PACE_MAX, rel=0.02)
+    with pytest.raises(ValueError, match="4-point windows"):
+        lo.pace_bins(pace, start_lib, jnp.zeros((W + 1, 2)), state)
+    with pytest.raises(ValueError, match="start-frame"):
+        lo.pace_model(start_lib.replace(cruise_axis=AXIS), W)
+
+
+def test_config_requires_the_start_frame_for_the_pace():
+    lane = load_config("lane_change")
+    with pytest.raises(ConfigError, match="observed_pace"):
+        replace(lane, intent=dataclasses.replace(lane.intent, longitudinal="observed_pace"))
+    assert load_config("left_turn").intent.longitudinal == "observed_pace"
+
+
+def test_left_turn_driver_faster_than_every_demonstration_is_predicted_at_its_own_pace(left_turn_cfg, lt_demos):
+    """A forward driver at 16 m/s (demonstrations: 11-14 m/s): the tube branch runs at the DTW
+    reference's pace and falls more than 6 m behind in 2.4 s; the paced branch stays within 2 m (the
+    tube's mean, which it follows, slows where demonstrations hesitate)."""
+    from jaxrisk.intent.from_config import fit_library, intent_model
+    from jaxrisk.intent.perception import RecognizerSettings, perceive, futures
+    from jaxrisk.world.scenario import Scenario
+
+    cfg = replace(left_turn_cfg, mismatch=dataclasses.replace(left_turn_cfg.mismatch, enabled=False),
+                  left_turn=dataclasses.replace(left_turn_cfg.left_turn, agent_speed_mps=Range(16.0, 16.0),
+                                                hesitation_prob=0.0))
+    lib = fit_library(cfg, lt_demos)
+    paced = intent_model(cfg, lib)
+    assert paced.pace is not None
+    settings = RecognizerSettings.from_config(cfg)
+    sc = Scenario(cfg)
+    state = sc.reset(jax.random.PRNGKey(0), maneuver=jnp.array([0]))
+    truth = [np.asarray(state.history[1][-1])]
+    for _ in range(12):
+        state = sc.step(state, 0)
+        truth.append(np.asarray(state.history[1][-1]))
+    first = sc.reset(jax.random.PRNGKey(0), maneuver=jnp.array([0])).history[1]
+    err = {}
+    for name, model in (("tube", paced.replace(pace=None)), ("pace", paced)):
+        seen = perceive(model, settings, flt.uniform_log_prior(lib), first)
+        pred = seen.branches.dense(futures(model, settings))
+        best = int(np.argmax(np.asarray(pred.prob)))
+        err[name] = np.linalg.norm(np.asarray(pred.mean)[best, 11] - truth[12])
+    assert err["pace"] < 2.0 and err["tube"] > 6.0   # measured: 1.7 m and 9.0 m

@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxrisk.config import ConfigError, Range, load_config, replace
 from jaxrisk.experiments.loop import TrialLog
@@ -119,7 +121,7 @@ def test_hold_keeps_a_flag_and_host_replay_agrees():
     scores = jnp.array([0.0, 9.0, 0.0, 0.0, 0.0, 9.0, 0.0])
     hold, got = jnp.int32(0), []
     for s in scores:
-        f, hold = mm.update_flag(s, 5.0, hold, 2)
+        f, hold = mm.update_flag(s > 5.0, hold, 2)
         got.append(bool(f))
     assert got == [False, True, True, True, False, True, True]
     raw = np.asarray(scores > 5.0)[None]
@@ -133,6 +135,35 @@ def test_conformal_threshold_bounds_the_false_alarm_rate():
         thr = mm.conformal_threshold(cal, alpha)
         assert np.mean(test > thr) < alpha + 3 * np.sqrt(alpha / len(cal))
     assert mm.conformal_threshold(np.zeros(10), 0.01) == np.inf  # too few windows for that alpha
+
+
+@settings(max_examples=40, deadline=None)
+@given(v=st.floats(0.0, 20.0), a=st.floats(-6.0, 3.0), heading=st.floats(-np.pi, np.pi),
+       x=st.floats(-50.0, 50.0), y=st.floats(-50.0, 50.0))
+def test_kinematic_features_recover_speed_acceleration_and_place(v, a, heading, x, y):
+    """Hand-solved: along a straight line s(t) = v t + a t^2 / 2 (t <= 0, newest at t = 0), the
+    quadratic fit returns (v, a) exactly, scaled to metres at the horizon T."""
+    t = (np.arange(W) - (W - 1)) * 0.2
+    s = v * t + 0.5 * a * t**2
+    if np.ptp(s) < 0.05:  # no direction of motion to speak of
+        return
+    u = np.array([np.cos(heading), np.sin(heading)])
+    window = np.array([x, y]) + s[:, None] * u
+    got = np.asarray(mm.kinematic_features(jnp.asarray(window, jnp.float32), 0.2, 4.8))
+    # a window whose motion reverses (s not monotone) points u at its net displacement: v, a flip sign
+    sign = np.sign(s[-1] - s[0])
+    want = np.array([sign * v * 4.8, sign * 0.5 * a * 4.8**2, x, y])
+    np.testing.assert_allclose(got, want, atol=0.02 + 1e-4 * np.abs(want).max())
+
+
+def test_support_score_is_the_nearest_neighbour_distance():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(1)
+    support = rng.normal(scale=30.0, size=(500, 4)).astype(np.float32)
+    queries = rng.normal(scale=30.0, size=(50, 4)).astype(np.float32)
+    got = np.asarray(jax.vmap(lambda f: mm.support_score(jnp.asarray(support), f))(jnp.asarray(queries)))
+    np.testing.assert_allclose(got, cKDTree(support).query(queries)[0], atol=0.02)  # float32 expansion
 
 
 # --- the left-turn world --------------------------------------------------------------------------
@@ -168,6 +199,22 @@ def test_agent_faster_than_every_demonstration_is_flagged_at_once(lt_setup, lt_d
     # Stated: flagged from its first window (t = 0, the world's constant-velocity history) and at
     # every step of its first 2 s.
     assert all(_flags_along(cfg, model, fast, seed=0, maneuver=0, steps=10))
+
+
+def test_agent_slower_than_every_demonstration_is_flagged_by_its_kinematics(lt_setup):
+    """A forward driver cruising at 9 m/s from 28 m (every demonstration driver starts at 30-42 m
+    at 11-14 m/s): its constant-speed window is explained by the braking tube's clocks (its
+    likelihood score stays under its threshold), but no demonstration window has that speed,
+    no deceleration and that place, so the kinematic-support test flags it from t = 0."""
+    cfg, model = lt_setup
+    slow = replace(cfg, left_turn=dataclasses.replace(cfg.left_turn, agent_speed_mps=Range(9.0, 9.0),
+                                                      agent_start_distance_m=Range(28.0, 28.0),
+                                                      hesitation_prob=0.0))
+    state = Scenario(slow).reset(jax.random.PRNGKey(0), maneuver=jnp.array([0]))
+    score, support, _ = mm.window_scores(model, state.history[1])
+    assert float(score) < float(model.mismatch.threshold)
+    assert float(support) > float(model.mismatch.support_threshold)
+    assert all(_flags_along(cfg, model, slow, seed=0, maneuver=0, steps=10))
 
 
 def test_nominal_agents_are_not_flagged(lt_setup):

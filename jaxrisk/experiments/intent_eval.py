@@ -25,9 +25,11 @@ world demonstrations drawn with ``experiment.demo_seed``:
   renormalised over the kept ones); Brier: sum over maneuvers of (p_M - 1[M true])^2;
   CV: constant velocity from the last two observed points, and (``cv_smoothed``) from the
   window's mean velocity (:func:`jaxrisk.intent.metrics.constant_velocity`); the stronger of
-  the two is the baseline (``cv_best_fde_m``). Every scheme is run and the difference is reported.
-  ``longitudinal``: the held-out scores of both along-road models (``intent.longitudinal``,
-  :mod:`jaxrisk.intent.longitudinal`) where both apply (cruise frame, simulated world); every
+  the two is the baseline (``cv_best_fde_m``). ``fde_by_maneuver`` / ``nll_by_maneuver``: FDE and
+  NLL over the pairs of each true maneuver. Every scheme is run and the difference is reported.
+  ``longitudinal``: the held-out scores of the along-road models (``intent.longitudinal``,
+  :mod:`jaxrisk.intent.longitudinal`) that apply on a simulated world (cruise frame: tube and
+  observed_speed; start frame: tube and observed_pace); every
   other held-out number is the configured model's. The paper protocol scores the tubes' own
   along-road motion: its trajectories are independent per-clock draws from the tubes, whose
   point-to-point steps are not a velocity (``observed_speed_end_displacement_error_m`` is the
@@ -50,6 +52,7 @@ from ..intent import filter as flt
 from ..intent import predict as pr
 from ..intent import tubes
 from ..intent.from_config import fit_library, fit_speed, horizon_periods
+from ..intent.longitudinal import pace_model
 from ..intent.metrics import pair_metrics
 from ..world import demos as world_demos
 from .results import IntentEvaluation
@@ -175,6 +178,10 @@ def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, l
             "fallbacks": int(fallback[pair].sum()),
             "tests": int(len(lengths)), "pairs": int(pair.sum())}
         out[scheme]["cv_best_fde_m"] = min(out[scheme]["cv_fde_m"], out[scheme]["cv_smoothed_fde_m"])
+        by_m = lambda x: {name: float(x[pair & (maneuver == m)[:, None]].mean())
+                          for m, name in enumerate(model.lib.names) if (maneuver == m).any()}
+        out[scheme]["fde_by_maneuver"] = by_m(err_mean[..., -1])
+        out[scheme]["nll_by_maneuver"] = by_m(nll.mean(-1))
     return out
 
 
@@ -198,14 +205,21 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     succ = list(i.successors) if successors is None else successors
     # library_intent_model: a refined library's temperature (and switch probability) apply.
     # Every number below is the configured along-road model's (intent.longitudinal); the held-out
-    # protocol also scores the other one (``longitudinal``) where it applies (cruise frame, simulated).
-    speed = fit_speed(cfg, lib) if cfg.simulated and tuple(lib.cruise_axis) != tubes.START_FRAME else None
-    along = {"tube": None, "observed_speed": speed}
+    # protocol also scores the others that apply (``longitudinal``).
+    start_frame = tuple(lib.cruise_axis) == tubes.START_FRAME
+    speed = fit_speed(cfg, lib) if cfg.simulated and not start_frame else None
     if i.longitudinal == "observed_speed" and speed is None:
         raise ValueError("intent.longitudinal = 'observed_speed': jaxrisk intent scores it on a simulated world in the "
                          "cruise frame; score recorded tracks with jaxrisk evaluate --train-tracks/--split")
+    # The along-road models that apply to this library: name -> (speed, pace) of the model.
+    along = {"tube": (None, None)}
+    if speed is not None:
+        along["observed_speed"] = (speed, None)
+    if start_frame:
+        along["observed_pace"] = (None, pace_model(lib, i.window))
     model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
-    model = model.replace(speed=along[i.longitudinal])
+    with_along = lambda name: model.replace(speed=along[name][0], pace=along[name][1])
+    model = with_along(i.longitudinal)
     key = jax.random.PRNGKey(seed)
     h = horizon_periods(cfg)
     tracks, lengths, maneuver = heldout_tracks(cfg, e.heldout_seed, e.demos_per_maneuver, h)
@@ -218,7 +232,7 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     paper_model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, "marginal")
     paper = paper_protocol(cfg, paper_model, jax.random.fold_in(key, 0), tests, "marginal")
     paper["likelihood_cov"] = paper["prediction_cov"] = "marginal"
-    paper["default_model"] = paper_protocol(cfg, model.replace(speed=None), jax.random.fold_in(key, 0), tests)
+    paper["default_model"] = paper_protocol(cfg, model.replace(speed=None, pace=None), jax.random.fold_in(key, 0), tests)
     if speed is not None:
         paper["observed_speed_end_displacement_error_m"] = paper_protocol(
             cfg, paper_model.replace(speed=speed), jax.random.fold_in(key, 0), tests,
@@ -228,12 +242,12 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     heldout["scheme_comparison"] = {
         s: {k: schemes[s][k] for k in ("accuracy", "ade_m", "fde_m", "nll", "brier")}
         for s in flt.SCHEMES}
-    if speed is not None:
-        other = next(name for name in along if name != i.longitudinal)
-        scored = {i.longitudinal: schemes[i.scheme],
-                  other: heldout_protocol(cfg, model.replace(speed=along[other]), jax.random.fold_in(key, 1), tracks,
-                                          lengths, maneuver, schemes=(i.scheme,))[i.scheme]}
-        keep = ("accuracy", "brier", "ade_m", "fde_m", "min_fde_m", "nll", "cv_best_fde_m")
+    if len(along) > 1 and cfg.simulated:
+        scored = {name: schemes[i.scheme] if name == i.longitudinal else heldout_protocol(
+            cfg, with_along(name), jax.random.fold_in(key, 1), tracks, lengths, maneuver, schemes=(i.scheme,))[i.scheme]
+            for name in along}
+        keep = ("accuracy", "brier", "ade_m", "fde_m", "min_fde_m", "nll", "cv_best_fde_m", "fde_by_maneuver",
+                "nll_by_maneuver")
         heldout["longitudinal"] = {name: {k: scored[name][k] for k in keep} for name in along}
     heldout["fde_reduction_vs_cv"] = 1.0 - heldout["fde_m"] / heldout["cv_fde_m"]
     heldout["fde_reduction_vs_best_cv"] = 1.0 - heldout["fde_m"] / heldout["cv_best_fde_m"]

@@ -16,7 +16,7 @@ import numpy as np
 from ..config import ScenarioConfig
 from ..intent.filter import IntentModel
 from ..intent.from_config import horizon_periods
-from ..intent.mismatch import MismatchSettings, held_flags, track_scores
+from ..intent.mismatch import MismatchSettings, held_flags, track_flags
 from ..world.demos import Demonstrations, demonstration_rollouts
 
 
@@ -27,8 +27,7 @@ def _initial_speed(demos: Demonstrations) -> np.ndarray:
 def _flags(cfg: ScenarioConfig, model: IntentModel, world: ScenarioConfig, seed: int, per_maneuver: int):
     h = horizon_periods(cfg)
     demos, tracks = demonstration_rollouts(world, seed, per_maneuver, h)
-    scores, valid = track_scores(model, tracks, demos.lengths, h)
-    raw = (scores > float(model.mismatch.threshold)) & valid
+    raw, valid = track_flags(model, tracks, demos.lengths, h)
     held = held_flags(raw, valid, MismatchSettings.from_config(cfg).hold_steps)
     return demos, raw, held, valid
 

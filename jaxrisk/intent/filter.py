@@ -76,6 +76,9 @@ class IntentModel:
       speed:  a ``jaxrisk.intent.longitudinal.SpeedModel``: branches move along the road at
               the agent's observed speed (``intent.longitudinal = "observed_speed"``), or None:
               at the tubes' (:mod:`jaxrisk.intent.longitudinal`).
+      pace:   a ``jaxrisk.intent.longitudinal.PaceModel``: start-frame branches run along
+              their tubes at the agent's observed pace (``intent.longitudinal =
+              "observed_pace"``), or None: one clock per control period.
     """
 
     lib: TubeLibrary
@@ -84,6 +87,7 @@ class IntentModel:
     trans: Transitions
     mismatch: object = None
     speed: object = None
+    pace: object = None
 
 
 @struct.dataclass

@@ -13,8 +13,9 @@ from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
 from ..options import TrackFrame
 from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, library_intent_model
-from .longitudinal import SpeedModel, fit_speed_model, track_windows
-from .mismatch import MismatchCalibration, conformal_threshold, track_scores
+from .longitudinal import SpeedModel, fit_speed_model, pace_model, track_windows
+from .mismatch import (MismatchCalibration, conformal_threshold, kinematic_features, support_score, track_scores,
+                       track_windows_apply)
 from .perception import horizon_periods
 from .tubes import START_FRAME, TubeLibrary, build_library_from, load_library, travel_axis_of
 from .windows import TrackSplit, split_tracks
@@ -130,6 +131,8 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
             raise ValueError(f"{cfg.name}: intent.longitudinal = 'observed_speed' on recorded tracks needs its "
                              "along-road spread fitted on training tracks (jaxrisk evaluate --train-tracks/--split)")
         model = model.replace(speed=fit_speed(cfg, lib) if speed is None else speed)
+    elif i.longitudinal == "observed_pace":
+        model = model.replace(pace=pace_model(lib, i.window))
     return model
 
 
@@ -144,18 +147,31 @@ def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary) -> SpeedModel:
 
 
 def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:
-    """The split-conformal threshold of the mismatch score (:mod:`jaxrisk.intent.mismatch`) at
-    ``mismatch.false_alarm_rate``, from ``mismatch.calibration_per_maneuver`` rollouts per
-    maneuver of ``cfg``'s world (``mismatch.calibration_seed``), every window a closed loop sees
-    from t = 0 to h steps past each demonstration's end."""
+    """The split-conformal thresholds of the mismatch signal (:mod:`jaxrisk.intent.mismatch`),
+    from ``mismatch.calibration_per_maneuver`` rollouts per maneuver of ``cfg``'s world
+    (``mismatch.calibration_seed``), every window a closed loop sees from t = 0 to h steps past
+    each demonstration's end: the likelihood score at ``mismatch.false_alarm_rate``, or, with
+    ``mismatch.kinematic_support``, it and the support score (against the windows of the
+    demonstration drivers, ``experiment.demo_seed``) at half that rate each."""
     import jax.numpy as jnp
 
-    m, h = cfg.mismatch, horizon_periods(cfg)
+    m, e, h = cfg.mismatch, cfg.experiment, horizon_periods(cfg)
+    alpha = m.false_alarm_rate / 2 if m.kinematic_support else m.false_alarm_rate
+    w, dt = cfg.intent.window, cfg.world.control_period_s
     demos, tracks = demonstration_rollouts(cfg, m.calibration_seed, m.calibration_per_maneuver, h)
     scores, valid = track_scores(model, tracks, demos.lengths, h)
     s = scores[valid]
-    return MismatchCalibration(threshold=jnp.float32(conformal_threshold(s, m.false_alarm_rate)),
-                               false_alarm_rate=jnp.float32(m.false_alarm_rate), windows=jnp.int32(s.size))
+    out = MismatchCalibration(threshold=jnp.float32(conformal_threshold(s, alpha)),
+                              false_alarm_rate=jnp.float32(m.false_alarm_rate), windows=jnp.int32(s.size))
+    if not m.kinematic_support:
+        return out
+    feats = lambda win: kinematic_features(win, dt, cfg.intent.horizon_s)
+    ref_demos, ref_tracks = demonstration_rollouts(cfg, e.demo_seed, e.demos_per_maneuver, h)
+    ref, ref_valid = track_windows_apply(feats, w, ref_tracks, ref_demos.lengths, h)
+    support = jnp.asarray(ref[ref_valid])
+    cal, cal_valid = track_windows_apply(lambda win: support_score(support, feats(win)), w, tracks, demos.lengths, h)
+    return out.replace(support=support, support_threshold=jnp.float32(conformal_threshold(cal[cal_valid], alpha)),
+                       horizon_s=jnp.float32(cfg.intent.horizon_s))
 
 
 def load_checked_library(cfg: ScenarioConfig, pfts) -> TubeLibrary:

@@ -1,4 +1,5 @@
-"""Along-road motion of a predicted branch, for tubes in the cruise frame.
+"""Along-road motion of a predicted branch: its speed (cruise frame) or its pace along the tube
+(start frame).
 
 ``intent.longitudinal = "tube"`` (the tubes' own): a branch cruises at the window's mean speed
 along the road axis u and adds its tube's along-road deviation (:mod:`jaxrisk.intent.tubes`,
@@ -16,6 +17,26 @@ prediction, so the Gaussian is calibrated to the predictor's own error, bias inc
 covariance is ``along_var u u^T + lat n n^T``, with lat the tube's displacement variance
 across the road (n perpendicular to u) and no cross term (the tubes' along-road spread,
 which the cross term came from, is replaced).
+
+``"observed_pace"`` (start frame: the left turn, whose maneuvers are speed profiles, so the
+tube's along-track motion cannot simply be replaced by a constant speed). A tube clock is one
+control period of the DTW reference driver, and DTW aligns every demonstration onto that
+clock, so a branch that advances one clock per step moves at the reference's pace, and the
+tube's displacement covariance has the drivers' differences in pace aligned away: a driver
+14 m/s fast is predicted at the reference's 12 m/s with a spread of under a metre. Here a
+branch at clock i runs along its tube at the rate
+
+    rho = v_obs / v_tube[M, i]      (v_obs: the window's mean speed, |x_w - x_1| / ((w - 1) dt);
+                                     v_tube: the tube mean's over the same span ending at i)
+
+clocks per control period, i.e. position mu[i + rho t] - mu[i] (linear interpolation between
+clocks, also of the displacement covariance, which keeps it positive definite), and keeps
+that rate through its successor tubes. The rate is 1 where either speed is below
+``MIN_PACE_SPEED`` (a stopped driver has no pace to read). The futures stay observation-
+independent tables (the index-form prediction, :class:`jaxrisk.intent.predict.Branches`): they
+are rolled out for a geometric grid of rates ``PACE_STEP**k``, |k| <= K, from 1/2 to 2, and a
+branch takes the nearest (at most 1 % off in rate: 0.7 m after 4.8 s at 14 m/s). The tube
+path, the maneuver recognition and the covariance's shape are the tubes'.
 """
 
 from __future__ import annotations
@@ -123,3 +144,57 @@ def track_windows(tracks, lengths, window: int, horizon: int):
     obs = tracks[:, k[:, None] + np.arange(window)]
     future = tracks[:, (k + window - 1)[:, None] + np.arange(1, horizon + 1)]
     return obs, future, k[None, :] < lengths[:, None]
+
+
+PACE_STEP = 1.02
+"""Ratio of neighbouring rates in the observed-pace grid."""
+PACE_MAX = 2.0
+"""The grid spans rates 1 / PACE_MAX .. PACE_MAX (clipped beyond)."""
+MIN_PACE_SPEED = 1.0
+"""m/s: below this (observed or tube speed) a branch keeps the tube's pace (rate 1)."""
+
+
+@struct.dataclass
+class PaceModel:
+    """The ``observed_pace`` model (module docstring).
+
+    Fields:
+      rates:      (R,) float32, the rate grid PACE_STEP**k, k = -K..K (clocks per control period).
+      tube_speed: (M, L) float32, m/s: the tube mean's speed over the window span ending at
+                  each clock (min(i, w - 1) clocks back; clock 0 uses clocks 0..1).
+      window:     static int, w, the span the speeds are taken over.
+    """
+
+    rates: jax.Array
+    tube_speed: jax.Array
+    window: int = struct.field(pytree_node=False, default=10)
+
+
+def pace_model(lib: TubeLibrary, window: int) -> PaceModel:
+    """The observed-pace tables of ``lib`` for w-point windows (needs no fitting)."""
+    if tuple(lib.cruise_axis) != START_FRAME:
+        raise ValueError("the observed-pace model is for start-frame tubes; in the cruise frame use observed_speed")
+    k = int(round(np.log(PACE_MAX) / np.log(PACE_STEP)))
+    rates = PACE_STEP ** np.arange(-k, k + 1, dtype=np.float64)
+    mean = np.asarray(lib.mean, np.float64)
+    clock = np.arange(lib.max_length)
+    span = np.clip(clock, 1, window - 1)
+    newest = np.maximum(clock, 1)
+    dist = np.linalg.norm(mean[:, newest] - mean[:, newest - span], axis=-1)
+    return PaceModel(rates=jnp.asarray(rates, jnp.float32),
+                     tube_speed=jnp.asarray(dist / (span * lib.control_period), jnp.float32), window=int(window))
+
+
+def pace_bins(pace: PaceModel, lib: TubeLibrary, window, state) -> jax.Array:
+    """(S,) int32 rate-grid index of each branch, ``state`` (S,) flat m * L + i, for the agent's
+    ``window`` (w, 2) (module docstring)."""
+    w = window.shape[0]
+    if w != pace.window:
+        raise ValueError(f"PaceModel was built for {pace.window}-point windows, got {w}")
+    observed = jnp.linalg.norm(window[-1] - window[0]) / ((w - 1) * lib.control_period)
+    tube = pace.tube_speed.reshape(-1)[state]
+    moving = (observed >= MIN_PACE_SPEED) & (tube >= MIN_PACE_SPEED)
+    rate = jnp.where(moving, observed / jnp.maximum(tube, MIN_PACE_SPEED), 1.0)
+    k = (pace.rates.shape[0] - 1) // 2
+    step = jnp.log(pace.rates[k + 1] / pace.rates[k])
+    return (jnp.clip(jnp.round(jnp.log(rate) / step), -k, k) + k).astype(jnp.int32)

@@ -23,6 +23,27 @@ split-conformal quantile: the ceil((n + 1)(1 - alpha))-th smallest of the n cali
 scores, so a window exchangeable with the calibration windows exceeds it with probability
 at most ``alpha = mismatch.false_alarm_rate``. A window above the threshold is *flagged*.
 
+Kinematic support (``mismatch.kinematic_support``; on in the left-turn configs). The window
+likelihood compares shapes of motion only (the recognizer shifts every window onto the tube),
+and DTW-aligned clocks are not time-consistent, so the tubes' displacement covariances are
+wide: a window of constant speed at 9 m/s is explained well by a braking tube's clocks where
+the mean speed passes 9 m/s, although no demonstration driver ever cruised at that speed at
+that place. The second signal asks exactly that. A window's kinematic features are
+
+    f(window) = (v T, a T^2 / 2, x, y)          (metres; :func:`kinematic_features`)
+
+with v and a the speed and acceleration at the newest point of a least-squares quadratic fit
+of the along-track positions (the track direction u = unit(o_{w-1} - o_0)), T the prediction
+horizon (s) and (x, y) the newest position in the world frame: each entry is the metres of
+position error at the horizon (or now, for the place) that a difference in it would make.
+The support score is the Euclidean distance from f to the nearest feature vector of the
+demonstration drivers' windows (``experiment.demo_seed``, the rollouts the tubes are fitted
+on, every window a closed loop would see), thresholded at its own split-conformal quantile on the calibration
+rollouts. With both signals each threshold is taken at alpha / 2 (Bonferroni), so a nominal
+window is flagged by either with probability at most alpha. The place makes this a property
+of a scenario's map: it is meant for worlds whose maneuvers happen at a fixed place (an
+intersection's stop line), not for a straight road where a lane change may happen anywhere.
+
 Hold. An agent stays flagged for ``hold_steps`` control periods after its last flagged
 window (a driver once seen outside the model is not trusted again on one good window).
 
@@ -70,13 +91,20 @@ class MismatchCalibration:
 
     Fields (all arrays):
       threshold:       () float32, score above which a window is flagged (nats).
-      false_alarm_rate: () float32, the alpha it was calibrated at.
+      false_alarm_rate: () float32, the alpha of the whole signal (both tests together).
       windows:         () int32, number of calibration windows n.
+      support:         (K, 4) float32 kinematic features of the demonstration windows
+                       (module docstring), or None: no kinematic-support test.
+      support_threshold: () float32, support score (m) above which a window is flagged, or None.
+      horizon_s:       () float32, the T of the features, or None.
     """
 
     threshold: jax.Array
     false_alarm_rate: jax.Array
     windows: jax.Array
+    support: jax.Array | None = None
+    support_threshold: jax.Array | None = None
+    horizon_s: jax.Array | None = None
 
 
 @dataclass(frozen=True)
@@ -110,10 +138,49 @@ def mismatch_score(model, window) -> jax.Array:
     return jnp.where(window_is_finite(window) & jnp.isfinite(best), -best, jnp.inf)
 
 
-def update_flag(score, threshold, hold, hold_steps: int):
-    """(flagged now (), next hold counter ()): the window is flagged when score > threshold,
-    and the agent stays flagged ``hold_steps`` control periods after its last flagged window."""
-    raw = score > threshold
+def kinematic_features(window, dt: float, horizon_s) -> jax.Array:
+    """(4,) features (v T, a T^2 / 2, x, y) of a window (w, 2) in world coordinates (module
+    docstring); a window that does not move has u = (1, 0) and v = a = 0."""
+    window = jnp.asarray(window)
+    w = window.shape[0]
+    d = window[-1] - window[0]
+    norm = jnp.linalg.norm(d)
+    u = jnp.where(norm > 1e-6, d / jnp.maximum(norm, 1e-6), jnp.array([1.0, 0.0], window.dtype))
+    along = (window - window[-1]) @ u
+    t = (jnp.arange(w, dtype=window.dtype) - (w - 1)) * dt
+    design = jnp.stack([jnp.ones_like(t), t, 0.5 * t**2], 1)
+    coef = jnp.linalg.pinv(design) @ along
+    horizon_s = jnp.asarray(horizon_s, window.dtype)
+    return jnp.stack([coef[1] * horizon_s, 0.5 * coef[2] * horizon_s**2, window[-1, 0], window[-1, 1]])
+
+
+def support_score(support, features) -> jax.Array:
+    """() distance (m) from ``features`` (4,) to the nearest row of ``support`` (K, 4).
+
+    Expanded as |s|^2 - 2 s.f + |f|^2 so that a batch of windows is one matrix product, not a
+    (batch, K, 4) difference array; float32 cancellation costs at most a few cm here (features
+    of tens of metres), far below the metre-scale thresholds."""
+    sq = jnp.sum(support**2, axis=-1) - 2.0 * (support @ features) + jnp.sum(features**2)
+    return jnp.sqrt(jnp.maximum(jnp.min(sq), 0.0))
+
+
+def window_scores(model, window):
+    """(likelihood score (), support score () or +inf on a non-finite window, 0 without a support
+    test, window above a threshold ()) for one window (w, 2); ``model.mismatch`` must be set."""
+    cal = model.mismatch
+    score = mismatch_score(model, window)
+    raw = score > cal.threshold
+    if cal.support is None:
+        return score, jnp.zeros((), score.dtype), raw
+    window = jnp.asarray(window, model.lib.mean.dtype)
+    feats = kinematic_features(jnp.where(jnp.isfinite(window), window, 0.0), model.lib.control_period, cal.horizon_s)
+    support = jnp.where(window_is_finite(window), support_score(cal.support, feats), jnp.inf)
+    return score, support, raw | (support > cal.support_threshold)
+
+
+def update_flag(raw, hold, hold_steps: int):
+    """(flagged now (), next hold counter ()): ``raw`` () bool, this window is above a threshold;
+    the agent stays flagged ``hold_steps`` control periods after its last flagged window."""
     counter = jnp.where(raw, hold_steps + 1, jnp.maximum(jnp.asarray(hold, jnp.int32) - 1, 0))
     return counter > 0, counter.astype(jnp.int32)
 
@@ -169,19 +236,35 @@ def select(flag, a: Branches, b: Branches) -> Branches:
 # --- calibration (host side) -------------------------------------------------------------------
 
 
-def track_scores(model, tracks, lengths, extra_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Scores (N, J) of every window a closed loop sees along tracks (N, w - 1 + T, 2) (the
-    layout of :func:`jaxrisk.world.demos.demonstration_rollouts`), and valid (N, J): step j
-    < length + extra_steps."""
-    w = model.window.window
+def track_windows_apply(fn, w: int, tracks, lengths, extra_steps: int):
+    """``fn`` (a jittable function of one window (w, 2) returning a pytree of arrays) on every
+    window a closed loop sees along tracks (N, w - 1 + T, 2) (the layout of
+    :func:`jaxrisk.world.demos.demonstration_rollouts`): (outputs with leading (N, J), valid
+    (N, J): step j < length + extra_steps)."""
     tracks = np.asarray(tracks, np.float32)
     steps = tracks.shape[1] - w + 1
     idx = np.arange(steps)[:, None] + np.arange(w)[None, :]
-    score = jax.jit(jax.vmap(jax.vmap(lambda win: mismatch_score(model, win))))
-    out = np.concatenate([np.asarray(score(jnp.asarray(tracks[k:k + 64][:, idx])))
-                          for k in range(0, len(tracks), 64)])
+    run = jax.jit(jax.vmap(jax.vmap(fn)))
+    parts = [jax.tree.map(np.asarray, run(jnp.asarray(tracks[k:k + 64][:, idx])))
+             for k in range(0, len(tracks), 64)]
+    out = jax.tree.map(lambda *p: np.concatenate(p), *parts)
     valid = np.arange(steps)[None, :] < (np.asarray(lengths)[:, None] + extra_steps)
     return out, valid
+
+
+def track_scores(model, tracks, lengths, extra_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Likelihood scores (N, J) of every window a closed loop sees along tracks, and valid
+    (N, J) (:func:`track_windows_apply`)."""
+    return track_windows_apply(lambda win: mismatch_score(model, win), model.window.window, tracks, lengths,
+                               extra_steps)
+
+
+def track_flags(model, tracks, lengths, extra_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Raw flags (N, J) bool of every window a closed loop sees along tracks (either test above
+    its threshold, :func:`window_scores`), and valid (N, J)."""
+    raw, valid = track_windows_apply(lambda win: window_scores(model, win)[2], model.window.window, tracks,
+                                     lengths, extra_steps)
+    return raw & valid, valid
 
 
 def conformal_threshold(scores: np.ndarray, alpha: float) -> float:

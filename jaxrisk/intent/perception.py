@@ -61,6 +61,8 @@ class Perception:
     (M,) the recognized (or the baseline's fixed) maneuver distribution before any mismatch
     response, fallback () bool (the filter fell back
     to its prior), mismatch_score () (nats, :func:`jaxrisk.intent.mismatch.mismatch_score`),
+    support_score () (m, the kinematic-support distance; 0 without that test,
+    :func:`jaxrisk.intent.mismatch.window_scores`),
     flagged () bool (the agent is treated as unexplained this step), hold () int32 (the
     mismatch hold counter: pass it to the next step)."""
 
@@ -69,6 +71,7 @@ class Perception:
     maneuver_probs: jax.Array
     fallback: jax.Array
     mismatch_score: jax.Array
+    support_score: jax.Array
     flagged: jax.Array
     hold: jax.Array
 
@@ -95,16 +98,19 @@ def perceive(model: IntentModel, settings: RecognizerSettings, log_prior, window
     predict. Where ``fixed`` (a bool, may be traced) the maneuver marginal is replaced by
     ``target`` (M,) before predicting (the Conservative / Risky baselines, the oracle);
     ``target=None``: never. ``hold`` () int32: the previous step's ``Perception.hold`` (None:
-    0). A flagged agent (score above ``model.mismatch.threshold``, or within the hold) gets
+    0). A flagged agent (a score above its threshold in ``model.mismatch``, or within the hold) gets
     ``settings.mismatch.response`` (:mod:`jaxrisk.intent.mismatch`); with the mismatch
     disabled or no calibration in ``model`` nothing is flagged and the prediction is the tubes'."""
     ms = settings.mismatch
     window = jnp.asarray(window, model.lib.mean.dtype)
     fr = filter_step(model, log_prior, window, settings.scheme)
-    score = mm.mismatch_score(model, window)
     hold = jnp.zeros((), jnp.int32) if hold is None else jnp.asarray(hold, jnp.int32)
+    if model.mismatch is not None:
+        score, support, raw = mm.window_scores(model, window)
+    else:
+        score, support, raw = mm.mismatch_score(model, window), jnp.zeros(()), jnp.zeros((), bool)
     if ms.enabled and model.mismatch is not None:
-        flagged, hold = mm.update_flag(score, model.mismatch.threshold, hold, ms.hold_steps)
+        flagged, hold = mm.update_flag(raw, hold, ms.hold_steps)
     else:
         flagged, hold = jnp.zeros((), bool), jnp.zeros((), jnp.int32)
     respond = ms.enabled and model.mismatch is not None and ms.response != MismatchResponse.NONE
@@ -124,4 +130,4 @@ def perceive(model: IntentModel, settings: RecognizerSettings, log_prior, window
     elif respond and ms.response == MismatchResponse.WIDEN:
         pred = mm.select(flagged, mm.widen(pred, ms.widen_factor), pred)
     return Perception(log_post=fr.log_post, branches=pred, maneuver_probs=probs, fallback=fr.fallback,
-                      mismatch_score=score, flagged=flagged, hold=hold)
+                      mismatch_score=score, support_score=support, flagged=flagged, hold=hold)

@@ -77,16 +77,27 @@ def _chol_2x2(cov):
     return jnp.stack([jnp.stack([l11, zero], -1), jnp.stack([l21, l22], -1)], -2)
 
 
-def _rollout(lib: TubeLibrary, successor, m0, i0, horizon: int, cov_mode: str):
+def _rollout(lib: TubeLibrary, successor, m0, i0, horizon: int, cov_mode: str, rate=None):
     """Future (maneuver, displacement from now, covariance) of one branch: (h,), (h, 2), (h, 2, 2).
 
     The carry is (m, a, c, offset, base): the branch is in tube m at clock c, entered at
     clock a (its current clock for the first tube, 0 for successors); ``offset`` and ``base``
-    accumulate the mean displacement and covariance of the tubes already completed.
+    accumulate the mean displacement and covariance of the tubes already completed. ``rate``
+    None: the clock advances one per control period; a () float: that many (the observed-pace
+    model, :mod:`jaxrisk.intent.longitudinal`), c is fractional and the tables are linearly
+    interpolated between clocks (a successor starts at clock ``rate``).
     """
 
+    def at(table, c):
+        """table[..., c] for a clock c (int, or float: interpolated)."""
+        if rate is None:
+            return table(c)
+        lo = jnp.floor(c).astype(jnp.int32)
+        f = c - lo
+        return table(lo) + f * (table(lo + jnp.minimum(1, lib.max_length - 1 - lo)) - table(lo))
+
     def seg_cov(m, a, c):
-        return lib.disp_cov[m, a, c] if cov_mode == "displacement" else lib.cov[m, c]
+        return at(lambda k: lib.disp_cov[m, a, k] if cov_mode == "displacement" else lib.cov[m, k], c)
 
     def step(carry, _):
         m, a, c, offset, base = carry
@@ -98,13 +109,19 @@ def _rollout(lib: TubeLibrary, successor, m0, i0, horizon: int, cov_mode: str):
         new_base = jnp.where(switch, base + seg_cov(m, a, end), base)
         new_m = jnp.where(switch, successor[m], m)
         new_a = jnp.where(switch, 0, a)
-        new_c = jnp.where(switch, 1, jnp.where(at_end, c, c + 1))
-        disp = new_offset + lib.mean[new_m, new_c] - lib.mean[new_m, new_a]
+        if rate is None:
+            first, advanced = 1, c + 1
+        else:
+            first = jnp.minimum(rate, lib.length[new_m] - 1).astype(c.dtype)
+            advanced = jnp.minimum(c + rate, end).astype(c.dtype)
+        new_c = jnp.where(switch, first, jnp.where(at_end, c, advanced))
+        disp = new_offset + at(lambda k: lib.mean[new_m, k], new_c) - lib.mean[new_m, new_a]
         cov = new_base + seg_cov(new_m, new_a, new_c)
         return (new_m, new_a, new_c, new_offset, new_base), (new_m, disp, cov)
 
     dtype = lib.mean.dtype
-    init = (m0, i0, i0, jnp.zeros((2,), dtype), jnp.zeros((2, 2), dtype))
+    c0 = i0 if rate is None else jnp.asarray(i0, dtype)
+    init = (m0, i0, c0, jnp.zeros((2,), dtype), jnp.zeros((2, 2), dtype))
     _, (maneuver, disp, cov) = jax.lax.scan(step, init, None, length=horizon)
     return maneuver, disp, cov
 
@@ -118,6 +135,8 @@ class FutureTables:
       disp:     (M, L, h, 2) float32, mean displacement from the current position (m), in
                 the library's frame (with ``model.speed``: its across-road part only).
       chol:     (M, L, h, 2, 2) float32, lower Cholesky factor of its covariance.
+    With ``model.pace`` (the observed-pace model) the leading axis is (R * M): one (M, L)
+    block per rate of its grid, so a flat state r * M * L + m * L + i picks rate r.
     """
 
     maneuver: jax.Array
@@ -141,8 +160,14 @@ def future_tables(model: IntentModel, horizon: int, cov_mode: str = "displacemen
     lib = model.lib
     m, i = jnp.meshgrid(jnp.arange(lib.num_maneuvers), jnp.arange(lib.max_length),
                         indexing="ij")
-    roll = lambda m, i: _rollout(lib, model.trans.successor, m, i, horizon, cov_mode)
-    maneuver, disp, cov = jax.vmap(jax.vmap(roll))(m, i)
+    if model.pace is None:
+        roll = lambda m, i: _rollout(lib, model.trans.successor, m, i, horizon, cov_mode)
+        maneuver, disp, cov = jax.vmap(jax.vmap(roll))(m, i)
+    else:
+        # One table per rate of the grid, stacked as (R * M, L, ...): flat state r * M * L + m * L + i.
+        paced = lambda r: jax.vmap(jax.vmap(lambda m, i: _rollout(lib, model.trans.successor, m, i, horizon,
+                                                                  cov_mode, r)))(m, i)
+        maneuver, disp, cov = (x.reshape((-1,) + x.shape[2:]) for x in jax.vmap(paced)(model.pace.rates))
     if model.speed is not None:
         disp, cov = longitudinal.speed_futures(lib, model.speed, disp, cov)
     return FutureTables(maneuver=maneuver.astype(jnp.int32), disp=disp, chol=_chol_2x2(cov))
@@ -164,7 +189,8 @@ class Branches:
 
     Fields:
       prob:        (S,) float32, as ``Prediction.prob``.
-      state:       (S,) int32, flat discrete state m * L + i of each branch (a row of the tables).
+      state:       (S,) int32, flat discrete state m * L + i of each branch (a row of the tables;
+                   with the observed-pace model r * M * L + m * L + i, r its rate).
       valid:       (S,) bool, as ``Prediction.valid``.
       pruned_mass: () float32, as ``Prediction.pruned_mass``.
       position:    (2,) float32, the agent's current position (newest window point).
@@ -213,6 +239,8 @@ def predict_branches(model: IntentModel, log_post, window, horizon: int = 24, ep
     dtype = lib.mean.dtype
     along = (cruise_motion(lib, window, horizon) if model.speed is None
              else longitudinal.speed_motion(lib, window, horizon))
+    if model.pace is not None:
+        idx = longitudinal.pace_bins(model.pace, lib, window, idx) * lib.num_maneuvers * lib.max_length + idx
     return Branches(prob=prob, state=idx, valid=valid, pruned_mass=pruned_mass, position=window[-1],
                     cruise=along, scale=jnp.ones((), dtype),
                     extra=jnp.zeros((), bool), extra_mean=jnp.zeros((horizon, 2), dtype),
