@@ -253,7 +253,7 @@ def test_left_turn_driver_faster_than_every_demonstration_is_predicted_at_its_ow
                                                 hesitation_prob=0.0))
     lib = fit_library(cfg, lt_demos)
     paced = intent_model(cfg, lib)
-    assert paced.pace is not None
+    assert np.asarray(paced.pace.paced).tolist() == [True, False]   # slow_down's tube stops: not paced
     settings = RecognizerSettings.from_config(cfg)
     sc = Scenario(cfg)
     state = sc.reset(jax.random.PRNGKey(0), maneuver=jnp.array([0]))

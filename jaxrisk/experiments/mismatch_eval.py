@@ -5,8 +5,9 @@
   every window a closed loop sees, from t = 0 to h steps past each demonstration's end) that
   are flagged, per window and with the hold the closed loop applies; per maneuver.
 * Detection: the same on rollouts of the shifted world (``shifted``; drivers unlike the
-  demonstrations), overall and for the agents whose initial speed exceeds every training
-  demonstration's: the share flagged at their first window and the steps until the first flag.
+  demonstrations), overall and for the agents whose initial speed exceeds (is below) every
+  training demonstration's: the share flagged at their first window and the steps until the
+  first flag.
 """
 
 from __future__ import annotations
@@ -52,21 +53,28 @@ def evaluate_mismatch(cfg: ScenarioConfig, model: IntentModel, train: Demonstrat
     e = cfg.experiment
     n = per_maneuver or e.demos_per_maneuver
     cal = model.mismatch
-    out = {"threshold_nats": float(cal.threshold), "false_alarm_rate_target": float(cal.false_alarm_rate),
+    out = {"threshold_nats": float(cal.threshold),
+           "support_threshold_m": None if cal.support_threshold is None else float(cal.support_threshold),
+           "support_windows": None if cal.support is None else int(cal.support.shape[0]),
+           "false_alarm_rate_target": float(cal.false_alarm_rate),
            "calibration_windows": int(cal.windows), "calibration_seed": cfg.mismatch.calibration_seed,
            "hold_steps": MismatchSettings.from_config(cfg).hold_steps, "response": str(cfg.mismatch.response),
            "heldout_seed": e.heldout_seed, "heldout": _rates(cfg, *_flags(cfg, model, cfg, e.heldout_seed, n))}
     if shifted is not None:
         demos, raw, held, valid = _flags(cfg, model, shifted, e.heldout_seed, n)
         det = _rates(cfg, demos, raw, held, valid)
-        fastest = float(_initial_speed(train).max())
-        fast = _initial_speed(demos) > fastest
+        speed, train_speed = _initial_speed(demos), _initial_speed(train)
         first = np.where(raw.any(axis=1), np.argmax(raw, axis=1), -1)
-        det["fastest_demonstration_mps"] = fastest
-        det["faster_than_every_demonstration"] = {
-            "tracks": int(fast.sum()),
-            "flagged_at_first_window": float(raw[fast, 0].mean()) if fast.any() else None,
-            "max_steps_to_first_flag": int(first[fast].max()) if fast.any() and (first[fast] >= 0).all() else None,
-            "never_flagged": int((first[fast] < 0).sum())}
+
+        def detection(sel):
+            return {"tracks": int(sel.sum()),
+                    "flagged_at_first_window": float(raw[sel, 0].mean()) if sel.any() else None,
+                    "max_steps_to_first_flag": int(first[sel].max()) if sel.any() and (first[sel] >= 0).all() else None,
+                    "never_flagged": int((first[sel] < 0).sum())}
+
+        det["fastest_demonstration_mps"] = float(train_speed.max())
+        det["slowest_demonstration_mps"] = float(train_speed.min())
+        det["faster_than_every_demonstration"] = detection(speed > train_speed.max())
+        det["slower_than_every_demonstration"] = detection(speed < train_speed.min())
         out["shifted"] = {"config": shifted.name, **det}
     return out

@@ -245,21 +245,28 @@ def mismatch_section(out: Path) -> list[str]:
              "`<scenario>_shifted` drivers (every driver range 2.5 times as wide) against them. Claimed: the mean "
              "of the chained per-trial execution risks the planner claimed (%); observed: near-collision rate % "
              "[95 % CI]; flagged: share of live agent-steps the mismatch signal flagged.", "",
-             "| scenario | held-out false alarms % of windows (with hold) | threshold nats | shifted windows flagged % "
-             "| faster than every demonstration: flagged at first window |",
-             "|---|---|---|---|---|"]
+             "| scenario | held-out false alarms % of windows (with hold) | thresholds: likelihood nats / "
+             "kinematic support m | shifted windows flagged % | faster than every demonstration: flagged at "
+             "first window | slower than every demonstration: flagged at first window |",
+             "|---|---|---|---|---|---|"]
+
+    def first_window(m, key):
+        d = m.get("shifted", {}).get(key, {})
+        ff = d.get("flagged_at_first_window")
+        return "-" if ff is None else f"{100 * ff:.0f} % of {d['tracks']}"
+
     for name in CONFIGS:
         path = out / name / "mismatch.json"
         if not path.exists():
             continue
         m = json.loads(path.read_text())
-        fast = m.get("shifted", {}).get("faster_than_every_demonstration", {})
-        ff = fast.get("flagged_at_first_window")
-        ff_text = "-" if ff is None else f"{100 * ff:.0f} % of {fast['tracks']}"
+        support = m.get("support_threshold_m")
         lines.append(f"| {name} | {100 * m['heldout']['flagged_window_rate']:.2f} "
-                     f"({100 * m['heldout']['flagged_with_hold_rate']:.2f}) | {m['threshold_nats']:.2f} | "
+                     f"({100 * m['heldout']['flagged_with_hold_rate']:.2f}) | {m['threshold_nats']:.2f} / "
+                     f"{'-' if support is None else f'{support:.2f}'} | "
                      f"{100 * m['shifted']['flagged_with_hold_rate']:.1f} | "
-                     f"{ff_text} |")
+                     f"{first_window(m, 'faster_than_every_demonstration')} | "
+                     f"{first_window(m, 'slower_than_every_demonstration')} |")
     lines += ["", "| scenario | planner | Δ | nominal claimed % | nominal observed % [95 % CI] | nominal flagged % "
                   "| shifted claimed % | shifted observed % [95 % CI] | shifted flagged % | shifted fallback steps "
                   "| shifted success % | shifted completion s |",

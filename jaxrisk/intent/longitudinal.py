@@ -32,7 +32,12 @@ branch at clock i runs along its tube at the rate
 clocks per control period, i.e. position mu[i + rho t] - mu[i] (linear interpolation between
 clocks, also of the displacement covariance, which keeps it positive definite), and keeps
 that rate through its successor tubes. The rate is 1 where either speed is below
-``MIN_PACE_SPEED`` (a stopped driver has no pace to read). The futures stay observation-
+``MIN_PACE_SPEED`` (a stopped driver has no pace to read), and for every branch of a maneuver
+whose tube stops (its mean moves less than ``MIN_PACE_SPEED`` between two clocks somewhere:
+the left turn's ``slow_down``): such a profile is set by a place (the stop line), a
+deceleration and a time (the dwell), none of which scales with the driver's cruising pace
+(paced anyway, ``slow_down``'s held-out FDE rose from 7.86 to 8.26 m while ``forward``'s fell
+from 8.00 to 7.13 m). The futures stay observation-
 independent tables (the index-form prediction, :class:`jaxrisk.intent.predict.Branches`): they
 are rolled out for a geometric grid of rates ``PACE_STEP**k``, |k| <= K, from 1/2 to 2, and a
 branch takes the nearest (at most 1 % off in rate: 0.7 m after 4.8 s at 14 m/s). The tube
@@ -162,11 +167,14 @@ class PaceModel:
       rates:      (R,) float32, the rate grid PACE_STEP**k, k = -K..K (clocks per control period).
       tube_speed: (M, L) float32, m/s: the tube mean's speed over the window span ending at
                   each clock (min(i, w - 1) clocks back; clock 0 uses clocks 0..1).
+      paced:      (M,) bool, the maneuver's tube never stops (module docstring): only its
+                  branches take the observed pace.
       window:     static int, w, the span the speeds are taken over.
     """
 
     rates: jax.Array
     tube_speed: jax.Array
+    paced: jax.Array
     window: int = struct.field(pytree_node=False, default=10)
 
 
@@ -181,8 +189,12 @@ def pace_model(lib: TubeLibrary, window: int) -> PaceModel:
     span = np.clip(clock, 1, window - 1)
     newest = np.maximum(clock, 1)
     dist = np.linalg.norm(mean[:, newest] - mean[:, newest - span], axis=-1)
+    step = np.linalg.norm(np.diff(mean, axis=1), axis=-1) / lib.control_period          # (M, L - 1)
+    inside = clock[None, 1:] < np.asarray(lib.length)[:, None]
+    paced = np.all(np.where(inside, step >= MIN_PACE_SPEED, True), axis=1)
     return PaceModel(rates=jnp.asarray(rates, jnp.float32),
-                     tube_speed=jnp.asarray(dist / (span * lib.control_period), jnp.float32), window=int(window))
+                     tube_speed=jnp.asarray(dist / (span * lib.control_period), jnp.float32),
+                     paced=jnp.asarray(paced), window=int(window))
 
 
 def pace_bins(pace: PaceModel, lib: TubeLibrary, window, state) -> jax.Array:
@@ -193,7 +205,8 @@ def pace_bins(pace: PaceModel, lib: TubeLibrary, window, state) -> jax.Array:
         raise ValueError(f"PaceModel was built for {pace.window}-point windows, got {w}")
     observed = jnp.linalg.norm(window[-1] - window[0]) / ((w - 1) * lib.control_period)
     tube = pace.tube_speed.reshape(-1)[state]
-    moving = (observed >= MIN_PACE_SPEED) & (tube >= MIN_PACE_SPEED)
+    paced = pace.paced[state // pace.tube_speed.shape[1]]
+    moving = paced & (observed >= MIN_PACE_SPEED) & (tube >= MIN_PACE_SPEED)
     rate = jnp.where(moving, observed / jnp.maximum(tube, MIN_PACE_SPEED), 1.0)
     k = (pace.rates.shape[0] - 1) // 2
     step = jnp.log(pace.rates[k + 1] / pace.rates[k])
