@@ -24,7 +24,7 @@ from .likelihood import gaussian_logpdf
 from .windows import Windows
 
 EVAL_CHUNK = 256
-"""Windows per ``lax.map`` batch of :func:`window_outcomes`."""
+"""Windows per compiled call of :func:`window_outcomes`."""
 
 
 def constant_velocity(window, steps, smoothed: bool = False):
@@ -77,27 +77,40 @@ class Outcomes:
     err_cv: jax.Array
 
 
-@functools.partial(jax.jit, static_argnames=("horizon", "scheme", "max_branches", "cov_mode"))
-def _outcomes(model: IntentModel, obs, future, horizon: int, scheme: str, eps: float,
-              max_branches: int, cov_mode: str) -> Outcomes:
+@functools.partial(jax.jit, static_argnames=("horizon", "scheme", "max_branches"))
+def _outcomes(model: IntentModel, fut: pr.FutureTables, obs, future, horizon: int, scheme: str, eps: float,
+              max_branches: int) -> Outcomes:
     key = jax.random.PRNGKey(0)  # _pair_metrics also draws samples; they are not used here
 
     def one(o, f):
         log_post = window_posterior(model, o, scheme)
-        pred = pr.predict(model, log_post, o, horizon, eps, max_branches, cov_mode)
+        pred = pr.predict_branches(model, log_post, o, horizon, eps, max_branches).dense(fut)
         err_mean, _, nll, err_cv, _ = pair_metrics(pred, o, f, key, 1)
         return Outcomes(log_probs=logsumexp(log_post, axis=-1), err_mean=err_mean, nll=nll, err_cv=err_cv)
 
-    return jax.lax.map(lambda x: one(*x), (obs, future), batch_size=EVAL_CHUNK)
+    return jax.vmap(one)(obs, future)
 
 
 def window_outcomes(model: IntentModel, windows: Windows, *, scheme: str = "window",
                     eps: float = 1e-4, max_branches: int = 32,
                     cov_mode: str = "displacement") -> Outcomes:
-    """Run the recognizer (posterior, pruned hybrid prediction) on every window."""
+    """Run the recognizer (posterior, pruned hybrid prediction) on every window.
+
+    The future tables are rolled out once, and the windows go through one compiled call per
+    ``EVAL_CHUNK`` (the last chunk padded) from a host loop. Inside one ``lax.map`` this
+    evaluation hung now and then in ``jaxrisk reproduce`` (every XLA thread waiting on a futex,
+    no CPU used; about one run in two of the refinement stage, not diagnosed further)."""
     dtype = model.lib.mean.dtype
-    return _outcomes(model, jnp.asarray(windows.obs, dtype), jnp.asarray(windows.future, dtype),
-                     windows.horizon, scheme, eps, max_branches, cov_mode)
+    fut = jax.jit(pr.future_tables, static_argnums=(1, 2))(model, windows.horizon, cov_mode)
+    obs, future = np.asarray(windows.obs, dtype), np.asarray(windows.future, dtype)
+    n = len(obs)
+    parts = []
+    for start in range(0, n, EVAL_CHUNK):
+        idx = np.minimum(np.arange(start, start + EVAL_CHUNK), n - 1)
+        out = _outcomes(model, fut, jnp.asarray(obs[idx]), jnp.asarray(future[idx]), windows.horizon, scheme, eps,
+                        max_branches)
+        parts.append(jax.tree.map(lambda x: np.asarray(x)[:min(EVAL_CHUNK, n - start)], out))
+    return jax.tree.map(lambda *p: jnp.asarray(np.concatenate(p)), *parts)
 
 
 def confusion_matrix(pred, label, num_classes: int) -> np.ndarray:
