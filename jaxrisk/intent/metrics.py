@@ -77,6 +77,10 @@ class Outcomes:
     err_cv: jax.Array
 
 
+_future_tables = jax.jit(pr.future_tables, static_argnums=(1, 2))
+"""One compiled roll-out of the futures per (model structure, horizon, covariance mode)."""
+
+
 @functools.partial(jax.jit, static_argnames=("horizon", "scheme", "max_branches"))
 def _outcomes(model: IntentModel, fut: pr.FutureTables, obs, future, horizon: int, scheme: str, eps: float,
               max_branches: int) -> Outcomes:
@@ -101,7 +105,7 @@ def window_outcomes(model: IntentModel, windows: Windows, *, scheme: str = "wind
     evaluation hung now and then in ``jaxrisk reproduce`` (every XLA thread waiting on a futex,
     no CPU used; about one run in two of the refinement stage, not diagnosed further)."""
     dtype = model.lib.mean.dtype
-    fut = jax.jit(pr.future_tables, static_argnums=(1, 2))(model, windows.horizon, cov_mode)
+    fut = _future_tables(model, windows.horizon, cov_mode)
     obs, future = np.asarray(windows.obs, dtype), np.asarray(windows.future, dtype)
     n = len(obs)
     parts = []
