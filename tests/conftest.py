@@ -1,9 +1,24 @@
 """Shared fixtures and builders: the shipped configs, demonstrations of them, and a small
-hand-made tube library with three clearly different maneuvers."""
+hand-made tube library with three clearly different maneuvers.
 
-import jax.numpy as jnp
-import numpy as np
-import pytest
+The suite shares one persistent XLA compilation cache between its processes (the xdist workers,
+the Ray actors and the scripts the tests start), since most of a closed-loop test's time is
+compiling the loop that another process has compiled already; it lives for one run (a fresh
+temporary directory, removed at the end) unless ``JAX_COMPILATION_CACHE_DIR`` names one."""
+
+import atexit
+import os
+import shutil
+import tempfile
+
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the first process (xdist's controller); its children inherit
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxrisk-test-xla-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+import jax.numpy as jnp  # noqa: E402  (after the cache settings, which JAX reads at import)
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 from jaxrisk.config import load_config
 from jaxrisk.intent import tubes

@@ -72,27 +72,25 @@ def _demo_slots(cfg: ScenarioConfig, maneuver: int) -> tuple[int, ...]:
     return slots
 
 
-def _rollouts(cfg: ScenarioConfig, maneuver: int, keys, steps: int):
-    """(history, positions, length) of :func:`_rollout_fn` for every key, key n driven by its slot
-    (:func:`_demo_slots`), in the order of ``keys``."""
-    slots = _demo_slots(cfg, maneuver)
-    if len(slots) == 1:
-        return _cached_rollout_fn(cfg, maneuver, slots[0], steps)(keys)
-    idx = np.arange(keys.shape[0])
-    parts = [(idx[k::len(slots)], _cached_rollout_fn(cfg, maneuver, slot, steps)(keys[k::len(slots)]))
-             for k, slot in enumerate(slots)]
-    order = np.argsort(np.concatenate([i for i, _ in parts]))
-    return tuple(np.concatenate([np.asarray(out[f]) for _, out in parts])[order] for f in range(3))
+def _rollouts(cfg: ScenarioConfig, keys, maneuvers, index, steps: int):
+    """(history, positions, length) of :func:`_rollout_fn` for every key: key n drives maneuver
+    ``maneuvers[n]`` from slot ``slots[index[n] % len(slots)]`` of that maneuver's slots
+    (:func:`_demo_slots`), ``index[n]`` its number among the maneuver's demonstrations."""
+    slots = [_demo_slots(cfg, m) for m in range(len(cfg.agents.maneuvers))]
+    slot = np.array([slots[m][i % len(slots[m])] for m, i in zip(np.asarray(maneuvers), np.asarray(index))],
+                    np.int32)
+    return _cached_rollout_fn(cfg, steps)(keys, jnp.asarray(maneuvers, jnp.int32), jnp.asarray(slot))
 
 
-def _rollout_fn(sc: Scenario, maneuver: int, slot: int, steps: int):
-    """Jitted: keys (N,) -> (history (N, W, 2): agent ``slot``'s observation window at t = 0,
-    newest point its start; positions (N, steps, 2) from t = 0, not truncated; length (N,): the
-    points until its ``maneuver`` is complete). Key n draws the other agents' maneuvers and
-    the reset from ``split(keys[n])``."""
+def _rollout_fn(sc: Scenario, steps: int):
+    """Jitted: (keys (N,), maneuver (N,), slot (N,)) -> (history (N, W, 2): agent ``slot``'s
+    observation window at t = 0, newest point its start; positions (N, steps, 2) from t = 0, not
+    truncated; length (N,): the points until its ``maneuver`` is complete). Key n draws the other
+    agents' maneuvers and the reset from ``split(keys[n])``. Maneuver and slot are traced, so
+    every demonstration of a config is one compiled call."""
     n = sc.n_agents
 
-    def run(key):
+    def run(key, maneuver, slot):
         k_reset, k_man = jax.random.split(key)
         others = jax.random.choice(k_man, len(sc.maneuvers), (n,), p=jnp.asarray(sc.cfg.agents.maneuver_probs))
         state = sc.reset(k_reset, maneuver=others.at[slot].set(maneuver))
@@ -125,10 +123,10 @@ def _rollout_fn(sc: Scenario, maneuver: int, slot: int, steps: int):
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_rollout_fn(cfg: ScenarioConfig, maneuver: int, slot: int, steps: int):
+def _cached_rollout_fn(cfg: ScenarioConfig, steps: int):
     """:func:`_rollout_fn` compiled once per config (demonstrations, held-out drivers and the
     mismatch calibration roll out the same world)."""
-    return _rollout_fn(Scenario(cfg), maneuver, slot, steps)
+    return _rollout_fn(Scenario(cfg), steps)
 
 
 def _keys(seed: int, m: int, per_maneuver: int):
@@ -153,29 +151,24 @@ def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, ex
     truncated at its demonstration's end, ``extra_steps`` past the longest one.
     """
     sc = Scenario(cfg)
-    hist_all, pos_all, len_all, man_all, seed_all = [], [], [], [], []
-    for m in range(len(cfg.agents.maneuvers)):
-        hist, pos, length = _rollouts(cfg, m, _keys(seed, m, per_maneuver), sc.max_steps)
-        hist_all.append(np.asarray(hist, np.float32))
-        pos_all.append(np.asarray(pos, np.float32))
-        len_all.append(np.asarray(length, np.int32))
-        man_all.append(np.full(per_maneuver, m, np.int32))
-        seed_all.append(seed * 1_000_000 + m * 100_000 + np.arange(per_maneuver, dtype=np.int64))
-    lengths = np.concatenate(len_all)
+    m_count = len(cfg.agents.maneuvers)
+    keys = jnp.concatenate([_keys(seed, m, per_maneuver) for m in range(m_count)])
+    maneuver = np.repeat(np.arange(m_count, dtype=np.int32), per_maneuver)
+    index = np.tile(np.arange(per_maneuver), m_count)
+    hist, pos, lengths = (np.asarray(x) for x in _rollouts(cfg, keys, maneuver, index, sc.max_steps))
+    pos, lengths = pos.astype(np.float32), lengths.astype(np.int32)
     t_max = int(lengths.max())
-    pos = np.concatenate(pos_all)
     valid = np.arange(pos.shape[1])[None, :] < lengths[:, None]
     padded = np.where(valid[..., None], pos, pos[np.arange(len(pos)), lengths - 1][:, None])
-    demos = Demonstrations(positions=padded[:, :t_max], lengths=lengths, maneuver=np.concatenate(man_all),
-                           seeds=np.concatenate(seed_all), maneuver_names=tuple(cfg.agents.maneuvers),
-                           control_period=cfg.world.control_period_s)
+    demos = Demonstrations(positions=padded[:, :t_max], lengths=lengths, maneuver=maneuver,
+                           seeds=seed * 1_000_000 + maneuver.astype(np.int64) * 100_000 + index,
+                           maneuver_names=tuple(cfg.agents.maneuvers), control_period=cfg.world.control_period_s)
     if extra_steps == 0:
         return demos, None
     steps = t_max + extra_steps
     if steps > sc.max_steps:  # continue past the world's time limit: roll out again, longer
-        pos = np.concatenate([np.asarray(_rollouts(cfg, m, _keys(seed, m, per_maneuver), steps)[1], np.float32)
-                              for m in range(len(cfg.agents.maneuvers))])
-    tracks = np.concatenate([np.concatenate(hist_all)[:, :-1], pos[:, :steps]], axis=1)
+        pos = np.asarray(_rollouts(cfg, keys, maneuver, index, steps)[1], np.float32)
+    tracks = np.concatenate([np.asarray(hist, np.float32)[:, :-1], pos[:, :steps]], axis=1)
     return demos, tracks
 
 
