@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from . import argtypes
+from . import argtypes, compile_cache
 from .config import ConfigError, load_config
 from .options import ClassWeight, CovSource, SolverName, TrackFrame, values
 
@@ -611,8 +611,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run a command. Invalid input (ValueError, which ConfigError and TrackFormatError are, and
     files that cannot be read) ends with its message and exit status 2; ``--traceback`` shows
-    where it was raised instead."""
+    where it was raised instead. Compiled programs persist between commands
+    (:mod:`jaxrisk.compile_cache`)."""
     args = build_parser().parse_args(argv)
+    compile_cache.enable()
     try:
         return args.func(args)
     except (ValueError, OSError) as exc:

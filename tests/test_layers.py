@@ -14,10 +14,11 @@ PACKAGE = Path(__file__).resolve().parents[1] / "jaxrisk"
 LAYERS = {
     "jaxrisk": 0, "jaxrisk.options": 0, "jaxrisk.config": 1, "jaxrisk.world": 2, "jaxrisk.data": 3,
     "jaxrisk.intent": 4, "jaxrisk.risk": 5, "jaxrisk.planner": 6, "jaxrisk.experiments": 7,
-    "jaxrisk.argtypes": 8, "jaxrisk.cli": 8,
+    "jaxrisk.compile_cache": 7, "jaxrisk.argtypes": 8, "jaxrisk.cli": 8,
 }
 LIBRARY = ("jaxrisk.world", "jaxrisk.data", "jaxrisk.intent", "jaxrisk.risk", "jaxrisk.planner")
-FORBIDDEN_IN_LIBRARY = ("argparse", "matplotlib", "jaxrisk.argtypes", "jaxrisk.experiments", "jaxrisk.cli")
+FORBIDDEN_IN_LIBRARY = ("argparse", "matplotlib", "jaxrisk.argtypes", "jaxrisk.experiments", "jaxrisk.cli",
+                        "jaxrisk.compile_cache")
 
 
 def module_name(path: Path, root: Path) -> str:
