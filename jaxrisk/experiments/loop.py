@@ -56,9 +56,14 @@ def _run_now(fn, *args) -> Future:
 
 
 def table_pieces(live_rows: np.ndarray, piece: int | None = None):
-    """[(rows, padded)]: the live trial indices in consecutive pieces of at most ``piece``
-    (default ``TABLE_PIECE``), each with its rows padded (repeating its first) to a power of two."""
-    piece = piece or TABLE_PIECE
+    """[(rows, padded)]: the live trial indices in consecutive pieces, each with its rows padded
+    (repeating its first) to a power of two. A piece holds ``piece`` rows (default: ``TABLE_PIECE``,
+    or, with fewer live trials than ``TABLE_WORKERS`` such pieces, the largest power of two that
+    still gives every table thread a piece, so a small sweep uses every core and pads at most its
+    last piece)."""
+    if piece is None:
+        share = -(-len(live_rows) // TABLE_WORKERS)
+        piece = min(TABLE_PIECE, 1 << int(np.floor(np.log2(max(share, 1)))))
     out = []
     for start in range(0, len(live_rows), piece):
         rows = live_rows[start:start + piece]
