@@ -11,10 +11,12 @@ import os
 import shutil
 import tempfile
 
+from jaxrisk import compile_cache  # imports no JAX
+
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the first process (xdist's controller); its children inherit
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxrisk-test-xla-")
-    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    os.environ[compile_cache.ENV] = tempfile.mkdtemp(prefix="jaxrisk-test-xla-")
+    atexit.register(shutil.rmtree, os.environ[compile_cache.ENV], ignore_errors=True)
+    compile_cache.enable()
 
 import jax.numpy as jnp  # noqa: E402  (after the cache settings, which JAX reads at import)
 import numpy as np  # noqa: E402
