@@ -34,6 +34,29 @@ def test_describe_counts_compiled_programs(tmp_path):
     assert compile_cache.describe(tmp_path) == {"dir": str(tmp_path), "entries": 1}
 
 
+def test_trim_removes_the_entries_used_longest_ago_until_under_the_limit(tmp_path):
+    for i, used in enumerate((300, 100, 400, 200)):  # entry i last used at time `used`
+        f = tmp_path / f"jit_f-{i}-cache"
+        f.write_bytes(b"x" * 10)
+        os.utime(f, (used, used))
+    (tmp_path / "jit_f-1-atime").write_bytes(b"t")  # left by JAX's own eviction in older caches
+    assert compile_cache.trim(tmp_path, max_bytes=40) == 0
+    assert compile_cache.trim(tmp_path, max_bytes=25) == 2  # 40 bytes -> 20: the two oldest go
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["jit_f-0-cache", "jit_f-2-cache"]
+    assert compile_cache.trim(tmp_path / "missing", 1) == 0
+
+
+def test_enable_trims_and_turns_off_jax_eviction(tmp_path, monkeypatch):
+    monkeypatch.setattr(compile_cache, "MAX_BYTES", 5)
+    (tmp_path / "jit_f-0-cache").write_bytes(b"x" * 10)
+    env = {"JAXRISK_COMPILE_CACHE": str(tmp_path)}
+    monkeypatch.delitem(sys.modules, "jax", raising=False)  # only the environment is set
+    assert compile_cache.enable(env) == tmp_path
+    assert not any(tmp_path.iterdir())
+    assert env["JAX_COMPILATION_CACHE_MAX_SIZE"] == "-1"
+    assert float(env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]) == compile_cache.MIN_COMPILE_S
+
+
 def _demos_command(out: Path, cache: str, xdg: Path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
     env.update(JAXRISK_COMPILE_CACHE=cache, XDG_CACHE_HOME=str(xdg))

@@ -109,6 +109,19 @@ def test_same_seed_same_demos(left_turn_cfg, lt_demos, tmp_path):
     assert loaded.maneuver_names == lt_demos.maneuver_names
 
 
+def test_a_demonstration_does_not_depend_on_how_many_are_drawn(lane_change_cfg):
+    # Demonstration n of a maneuver has its own key, and the rollouts run in batches of one fixed
+    # size, so it is the same float32 numbers in a draw of 2 per maneuver as in one of 100 (before,
+    # XLA's code for a batch of 6 and one of 300 rounded lane-change positions differently).
+    many = generate_demonstrations(lane_change_cfg, seed=5, per_maneuver=100)
+    few = generate_demonstrations(lane_change_cfg, seed=5, per_maneuver=2)
+    t = few.positions.shape[1]
+    for m in range(len(lane_change_cfg.agents.maneuvers)):
+        rows = np.flatnonzero(many.maneuver == m)[:2]
+        np.testing.assert_array_equal(few.lengths[few.maneuver == m], many.lengths[rows])
+        np.testing.assert_array_equal(few.positions[few.maneuver == m], many.positions[rows, :t])
+
+
 @pytest.mark.parametrize("name", ["left_turn_cfg", "lane_change_cfg"])
 def test_vmapped_and_unbatched_steps_agree(request, name):
     sc = Scenario(request.getfixturevalue(name))

@@ -72,14 +72,27 @@ def _demo_slots(cfg: ScenarioConfig, maneuver: int) -> tuple[int, ...]:
     return slots
 
 
+ROLLOUTS_PER_MANEUVER = 100
+"""A compiled rollout call drives this many rollouts per agent maneuver (the configs' default
+demonstration and calibration counts, so those draws are one call). A draw of any size runs in
+such calls, the last one padded, so one program per config and length serves demonstrations,
+held-out drivers and the mismatch calibration whatever their counts."""
+
+
 def _rollouts(cfg: ScenarioConfig, keys, maneuvers, index, steps: int):
-    """(history, positions, length) of :func:`_rollout_fn` for every key: key n drives maneuver
-    ``maneuvers[n]`` from slot ``slots[index[n] % len(slots)]`` of that maneuver's slots
-    (:func:`_demo_slots`), ``index[n]`` its number among the maneuver's demonstrations."""
+    """(history, positions, length) numpy arrays of :func:`_rollout_fn` for every key: key n
+    drives maneuver ``maneuvers[n]`` from slot ``slots[index[n] % len(slots)]`` of that
+    maneuver's slots (:func:`_demo_slots`), ``index[n]`` its number among the maneuver's
+    demonstrations."""
     slots = [_demo_slots(cfg, m) for m in range(len(cfg.agents.maneuvers))]
     slot = np.array([slots[m][i % len(slots[m])] for m, i in zip(np.asarray(maneuvers), np.asarray(index))],
                     np.int32)
-    return _cached_rollout_fn(cfg, steps)(keys, jnp.asarray(maneuvers, jnp.int32), jnp.asarray(slot))
+    n, batch = len(slot), ROLLOUTS_PER_MANEUVER * len(cfg.agents.maneuvers)
+    rows = np.arange(-(-n // batch) * batch) % n  # pad by repeating from the start
+    args = (np.asarray(keys)[rows], np.asarray(maneuvers, np.int32)[rows], slot[rows])  # host-side: no per-size op
+    fn = _cached_rollout_fn(cfg, steps)
+    calls = [fn(*(a[i:i + batch] for a in args)) for i in range(0, len(rows), batch)]
+    return tuple(np.concatenate([np.asarray(c[j]) for c in calls])[:n] for j in range(3))
 
 
 def _rollout_fn(sc: Scenario, steps: int):
@@ -129,9 +142,14 @@ def _cached_rollout_fn(cfg: ScenarioConfig, steps: int):
     return _rollout_fn(Scenario(cfg), steps)
 
 
-def _keys(seed: int, m: int, per_maneuver: int):
+def _keys(seed: int, m: int, per_maneuver: int) -> np.ndarray:
+    """(per_maneuver, 2) uint32: key n is ``fold_in(fold_in(PRNGKey(seed), m), n)`` (integer
+    arithmetic, computed for whole batches of ``ROLLOUTS_PER_MANEUVER`` so that every count
+    runs the same operations)."""
     base = jax.random.PRNGKey(seed)
-    return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, m), i))(jnp.arange(per_maneuver))
+    padded = -(-per_maneuver // ROLLOUTS_PER_MANEUVER) * ROLLOUTS_PER_MANEUVER
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, m), i))(jnp.arange(padded))
+    return np.asarray(keys)[:per_maneuver]
 
 
 def generate_demonstrations(cfg: ScenarioConfig, seed: int, per_maneuver: int) -> Demonstrations:
@@ -152,10 +170,10 @@ def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, ex
     """
     sc = Scenario(cfg)
     m_count = len(cfg.agents.maneuvers)
-    keys = jnp.concatenate([_keys(seed, m, per_maneuver) for m in range(m_count)])
+    keys = np.concatenate([_keys(seed, m, per_maneuver) for m in range(m_count)])
     maneuver = np.repeat(np.arange(m_count, dtype=np.int32), per_maneuver)
     index = np.tile(np.arange(per_maneuver), m_count)
-    hist, pos, lengths = (np.asarray(x) for x in _rollouts(cfg, keys, maneuver, index, sc.max_steps))
+    hist, pos, lengths = _rollouts(cfg, keys, maneuver, index, sc.max_steps)
     pos, lengths = pos.astype(np.float32), lengths.astype(np.int32)
     t_max = int(lengths.max())
     valid = np.arange(pos.shape[1])[None, :] < lengths[:, None]
@@ -166,8 +184,11 @@ def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, ex
     if extra_steps == 0:
         return demos, None
     steps = t_max + extra_steps
-    if steps > sc.max_steps:  # continue past the world's time limit: roll out again, longer
-        pos = np.asarray(_rollouts(cfg, keys, maneuver, index, steps)[1], np.float32)
+    if steps > sc.max_steps:
+        # Continue past the world's time limit: roll out again, as long as any draw of this
+        # config can need (a longer scan's first steps are the same numbers), so the length of
+        # the compiled program does not depend on this draw's longest demonstration.
+        pos = np.asarray(_rollouts(cfg, keys, maneuver, index, sc.max_steps + extra_steps)[1], np.float32)
     tracks = np.concatenate([np.asarray(hist, np.float32)[:, :-1], pos[:, :steps]], axis=1)
     return demos, tracks
 
