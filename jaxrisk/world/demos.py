@@ -75,8 +75,10 @@ def _demo_slots(cfg: ScenarioConfig, maneuver: int) -> tuple[int, ...]:
 ROLLOUTS_PER_MANEUVER = 100
 """A compiled rollout call drives this many rollouts per agent maneuver (the configs' default
 demonstration and calibration counts, so those draws are one call). A draw of any size runs in
-such calls, the last one padded, so one program per config and length serves demonstrations,
-held-out drivers and the mismatch calibration whatever their counts."""
+such calls, the last one padded. XLA's code, and with it the float32 rounding, depends on the
+batch size, so this keeps a rollout's numbers independent of how many are drawn with it; it also
+lets one program per config and length serve demonstrations, held-out drivers and the mismatch
+calibration whatever their counts."""
 
 
 def _rollouts(cfg: ScenarioConfig, keys, maneuvers, index, steps: int):
