@@ -11,7 +11,7 @@ depend on it: a loaded program is the one that was compiled.
 already set is left to JAX. Library users who import jaxrisk are not affected; they configure
 JAX themselves.
 
-Every program is written, however fast it compiled: a reproduction compiles about 700 small
+Every program is written, however fast it compiled: a reproduction compiles about 650 small
 host-side operations besides its large programs, and loading them is about four times faster
 than compiling them again (a warm ``reproduce --quick --trials 20``: 186 s with only programs
 over 0.5 s kept, 143 s with all). JAX's own size limit is not used: it scans the whole directory
@@ -57,14 +57,14 @@ def enable(environ=None) -> Path | None:
         return None
     trim(path, MAX_BYTES)
     # max size -1: JAX keeps no access times and evicts nothing (``trim`` does that instead).
-    environ.update(JAX_COMPILATION_CACHE_DIR=str(path), JAX_COMPILATION_CACHE_MAX_SIZE="-1",
-                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(MIN_COMPILE_S))
+    settings = {"jax_compilation_cache_dir": str(path), "jax_compilation_cache_max_size": -1,
+                "jax_persistent_cache_min_compile_time_secs": MIN_COMPILE_S}
+    environ.update({name.upper(): str(value) for name, value in settings.items()})
     if "jax" in sys.modules:  # JAX reads those at import; one imported already takes them here
         import jax
 
-        jax.config.update("jax_compilation_cache_dir", str(path))
-        jax.config.update("jax_compilation_cache_max_size", -1)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
+        for name, value in settings.items():
+            jax.config.update(name, value)
     return path
 
 
