@@ -7,21 +7,31 @@ the closed loop runs (the prediction in index form, ``predict.Branches``) and, f
 comparison, of the same step writing out every branch's means and Cholesky factors
 (``predict.recognize``, what the evaluation reads), and of the closed loop's step with the
 observed-speed along-road model (``intent.longitudinal``; the same demonstrations in the
-cruise frame, the model's spread fitted on their windows).
+cruise frame, the model's spread fitted on their windows). ``--configs`` also times the closed
+loop's own perception kernel (``ClosedLoop.kernels.perceive``: filter, mismatch scores and
+response, prediction) on shipped scenarios, with their fitted tubes, on the windows of trials
+driven 25 steps with the fallback action.
     python benchmarks/intent_step.py [--json PATH] [--scheme window|recursive|paper]
+        [--configs lane_change,left_turn]
 """
 
 import argparse
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from common import machine, time_call, write_json
+from jaxrisk.config import load_config
+from jaxrisk.experiments.loop import ClosedLoop
+from jaxrisk.experiments.planners import PlannerSpec
+from jaxrisk.experiments.sweep import trial_keys
 from jaxrisk.intent import filter as flt
 from jaxrisk.intent import longitudinal as lo
 from jaxrisk.intent import predict as pr
 from jaxrisk.intent import tubes
+from jaxrisk.intent.from_config import intent_model, library_for
 from jaxrisk.intent.windows import make_windows
 from jaxrisk.world.demos import Demonstrations
 
@@ -30,6 +40,31 @@ WINDOW = 10
 HORIZON = 24
 BRANCHES = 32
 TUBE_LENGTH = 56
+DRIVEN_STEPS = 25
+
+
+def closed_loop_perceive(config: str, trials: int, repeats: int) -> dict:
+    """Compile and median run time of a scenario's closed-loop perception call for ``trials``."""
+    cfg = load_config(config)
+    loop = ClosedLoop(cfg, intent_model(cfg, library_for(cfg)), PlannerSpec("ours", cfg.planner.risk_bound),
+                      search_workers=0)
+    k = loop.kernels
+    states = k.reset(trial_keys(cfg.experiment.seed, 0, trials))
+    log_prior = jnp.broadcast_to(loop.uniform_prior, (trials, loop.n) + loop.uniform_prior.shape)
+    hold = jnp.zeros((trials, loop.n), jnp.int32)
+    perceive = lambda lp, h: k.perceive(loop.model, states, lp, h, loop.fixed, loop.target, loop.oracle)
+    first = None
+    for _ in range(DRIVEN_STEPS):
+        t0 = time.perf_counter()
+        seen = jax.block_until_ready(perceive(log_prior, hold))
+        first = time.perf_counter() - t0 if first is None else first
+        log_prior, hold = seen.log_post, seen.hold
+        states = k.step(states, jnp.asarray(np.asarray(k.fallback(states), np.int32)))
+    _, median, _ = time_call(perceive, log_prior, hold, repeats=repeats)
+    lib = loop.model.lib
+    return {"compile_s": first, "median_ms": median * 1e3, "agents": loop.n, "maneuvers": lib.num_maneuvers,
+            "tube_length": lib.max_length, "branches": cfg.intent.max_branches,
+            "mismatch_response": cfg.mismatch.response if cfg.mismatch.enabled else "off"}
 
 
 def main():
@@ -37,6 +72,8 @@ def main():
     ap.add_argument("--json", default=None)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--scheme", default="window", choices=flt.SCHEMES)
+    ap.add_argument("--configs", default="", help="comma-separated shipped scenarios whose closed-loop "
+                    "perception call is timed too (e.g. lane_change,left_turn)")
     args = ap.parse_args()
 
     pos, lens, man = tubes.synthetic_demonstrations(jax.random.PRNGKey(0), 30)
@@ -85,6 +122,12 @@ def main():
     out.update(compile_s=big["branches"]["compile_s"], median_ms=big["branches"]["median_ms"],
                dense_median_ms=big["dense"]["median_ms"],
                observed_speed_median_ms=big["observed_speed"]["median_ms"], trials=1000)
+    out["closed_loop"] = {}
+    for config in filter(None, args.configs.split(",")):
+        row = out["closed_loop"][config] = closed_loop_perceive(config, 1000, args.repeats)
+        print(f"B= 1000 x {row['agents']} agents, {config} closed-loop perceive (M = {row['maneuvers']}, "
+              f"L = {row['tube_length']}, S = {row['branches']}, mismatch {row['mismatch_response']}): first call "
+              f"{row['compile_s']:.2f} s, median run {row['median_ms']:.2f} ms")
     print(f"machine: {out['machine']}")
     write_json(args.json, out)
 

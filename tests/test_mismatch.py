@@ -91,6 +91,26 @@ def test_physics_response_adds_the_constant_velocity_branch(toy_model):
     np.testing.assert_array_equal(seen.log_post, plain.log_post)
 
 
+def test_physics_response_keeps_the_top_k_a_top_k(toy_model):
+    """The response reads the most likely slot without slicing lax.top_k's output: a slice makes
+    XLA's CPU backend lower the top-k as a full sort of every state, 5x slower in the lane
+    change's batched perceive step (its states unchanged)."""
+    physics = _settings(MismatchResponse.PHYSICS, physics_weight=0.5, physics_accel_std_mps2=1.0,
+                        physics_lateral_std_mps=0.3)
+    prior = flt.uniform_log_prior(toy_model.lib)
+    step = jax.jit(jax.vmap(lambda w: perceive(toy_model, physics, prior, w)))
+    windows = jnp.stack([jnp.asarray(WEST_FAST), jnp.asarray(EAST_TUBE)])
+    hlo = step.lower(windows).compile().as_text()
+    if jax.default_backend() == "cpu":
+        assert " sort(" not in hlo
+    batched = step(windows)
+    for i, w in enumerate((WEST_FAST, EAST_TUBE)):
+        one = perceive(toy_model, physics, prior, w)
+        np.testing.assert_array_equal(batched.branches.state[i], one.branches.state)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=2e-4, atol=1e-5),
+                     batched.branches, one.branches)
+
+
 def test_unflagged_prediction_is_the_tubes(toy_model):
     prior = flt.uniform_log_prior(toy_model.lib)
     off = perceive(toy_model.replace(mismatch=None), _settings(MismatchResponse.PHYSICS), prior, EAST_TUBE)

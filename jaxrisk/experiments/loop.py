@@ -142,7 +142,14 @@ def _compiled(cfg: ScenarioConfig, mesh=None) -> Kernels:
         truth = jax.nn.one_hot(jnp.maximum(states.maneuver[:, 1:], 0), num_m)
         targets = jnp.where(oracle, truth, jnp.broadcast_to(target, truth.shape))
         agent = lambda p, w, k, tg: perceive(model, settings, p, w, fixed, tg, k)
-        return jax.vmap(jax.vmap(agent))(log_prior, states.history[:, 1:], hold, targets)
+        # One vmap over every (trial, agent) pair rather than one per axis: under two, XLA fuses
+        # the kinematic-support test's matrix product with its minimum into a kernel 5-15x slower
+        # (the left turn's step took 80 ms at 1000 trials; README, *The closed loop's perception
+        # call*, for the numbers compared).
+        b, n = hold.shape
+        pairs = lambda x: x.reshape((b * n,) + x.shape[2:])
+        seen = jax.vmap(agent)(pairs(log_prior), pairs(states.history[:, 1:]), pairs(hold), pairs(targets))
+        return jax.tree.map(lambda x: x.reshape((b, n) + x.shape[1:]), seen)
 
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks, batched=True)
     # The rows are gathered before the split, so each device builds the tables of its share of

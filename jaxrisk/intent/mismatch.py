@@ -211,14 +211,20 @@ def add_physics_branch(br: Branches, fut: FutureTables, window, weight: float, d
     mass ``weight``, the others are scaled by 1 - weight (module docstring). ``fut``: the
     tables ``br`` indexes (the most likely branch's motion gives the direction at low speed)."""
     horizon = br.cruise.shape[0]
+    slots = jnp.arange(br.state.shape[0])
+    last = slots == slots.size - 1
+    # Selections and sums over the slots rather than slices: a slice of lax.top_k's output
+    # (br.state[0], br.prob[:-1]) makes XLA's CPU backend lower the top-k as a full sort of every
+    # state, which made the lane change's perceive step 5x slower. Same values either way.
+    best = jnp.sum(jnp.where(slots == 0, br.state, 0))
     # The most likely branch's last dense mean minus the current position, summed in the order
     # ``Branches.dense`` sums it, so the direction is bit for bit the dense prediction's.
-    direction = br.position + (state_rows(fut.disp, br.state[0])[-1] + br.cruise[-1]) - window[-1]
+    direction = br.position + (state_rows(fut.disp, best)[-1] + br.cruise[-1]) - window[-1]
     mean, chol = physics_branch(window, horizon, dt, cov_floor, accel_std, lateral_std, direction)
     keep = 1.0 - weight
-    dropped = br.prob[-1]
-    prob = jnp.concatenate([keep * br.prob[:-1], jnp.array([weight], br.prob.dtype)])
-    return br.replace(prob=prob, state=br.state.at[-1].set(br.state[0]), valid=br.valid.at[-1].set(True),
+    dropped = jnp.sum(jnp.where(last, br.prob, 0.0))
+    prob = jnp.where(last, jnp.asarray(weight, br.prob.dtype), keep * br.prob)
+    return br.replace(prob=prob, state=jnp.where(last, best, br.state), valid=br.valid | last,
                       pruned_mass=keep * (br.pruned_mass + dropped), extra=jnp.ones((), bool),
                       extra_mean=mean, extra_chol=chol)
 
