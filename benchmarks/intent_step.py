@@ -8,7 +8,7 @@ comparison, of the same step writing out every branch's means and Cholesky facto
 (``predict.recognize``, what the evaluation reads), and of the closed loop's step with the
 observed-speed along-road model (``intent.longitudinal``; the same demonstrations in the
 cruise frame, the model's spread fitted on their windows). ``--configs`` also times the closed
-loop's own perception kernel (``ClosedLoop.kernels.perceive``: filter, mismatch scores and
+loop's own perception kernel (``ClosedLoop.perceive``: filter, mismatch scores and
 response, prediction) on shipped scenarios, with their fitted tubes, on the windows of trials
 driven 25 steps with the fallback action.
     python benchmarks/intent_step.py [--json PATH] [--scheme window|recursive|paper]
@@ -50,9 +50,8 @@ def closed_loop_perceive(config: str, trials: int, repeats: int) -> dict:
                       search_workers=0)
     k = loop.kernels
     states = k.reset(trial_keys(cfg.experiment.seed, 0, trials))
-    log_prior = jnp.broadcast_to(loop.uniform_prior, (trials, loop.n) + loop.uniform_prior.shape)
-    hold = jnp.zeros((trials, loop.n), jnp.int32)
-    perceive = lambda lp, h: k.perceive(loop.model, states, lp, h, loop.fixed, loop.target, loop.oracle)
+    log_prior, hold = loop.initial_beliefs(trials)
+    perceive = lambda lp, h: loop.perceive(states, lp, h)
     first = None
     for _ in range(DRIVEN_STEPS):
         t0 = time.perf_counter()

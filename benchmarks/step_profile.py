@@ -45,8 +45,7 @@ def run(loop: ClosedLoop, keys, rollouts):
     spent, trial_steps = defaultdict(float), 0
     clock = time.perf_counter
     states = k.reset(keys)
-    log_prior = jnp.broadcast_to(loop.uniform_prior, (keys.shape[0], loop.n) + loop.uniform_prior.shape)
-    hold = jnp.zeros((keys.shape[0], loop.n), jnp.int32)
+    log_prior, hold = loop.initial_beliefs(keys.shape[0])
     for _ in range(sc.max_steps):
         start = clock()
         live = ~np.asarray(states.done)
@@ -54,8 +53,7 @@ def run(loop: ClosedLoop, keys, rollouts):
             break
         trial_steps += int(live.sum())
         t0 = clock()
-        seen = jax.block_until_ready(k.perceive(loop.model, states, log_prior, hold, loop.fixed, loop.target,
-                                                loop.oracle))
+        seen = jax.block_until_ready(loop.perceive(states, log_prior, hold))
         spent["recognize"] += clock() - t0
         log_prior, hold = seen.log_post, seen.hold
         actions = np.array(k.fallback(states), np.int32)

@@ -213,6 +213,17 @@ class ClosedLoop:
         return turn.astype(jnp.int32), turn
 
     # ---------------------------------------------------------------- run
+    def initial_beliefs(self, b: int):
+        """(log_prior (b, n, M, L), hold (b, n) int32): every agent's filter state before its first
+        window (uniform prior, not flagged)."""
+        log_prior = jnp.broadcast_to(self.uniform_prior, (b, self.n) + self.uniform_prior.shape)
+        return log_prior, jnp.zeros((b, self.n), jnp.int32)
+
+    def perceive(self, states, log_prior, hold):
+        """One batched perception step of every agent (``Kernels.perceive``) with this loop's
+        model and planner belief: the :class:`jaxrisk.intent.perception.Perception` (B, n)."""
+        return self.kernels.perceive(self.model, states, log_prior, hold, self.fixed, self.target, self.oracle)
+
     def search_job(self) -> SearchJob:
         solver = self.planner.solver if isinstance(self.planner, SearchPlanner) else self.cfg.planner.solver
         opts = {"max_expansions": self.cfg.planner.max_expansions} if solver == "rao_star" else {}
@@ -226,8 +237,7 @@ class ClosedLoop:
         log = TrialLog(b, t_max, self.n, self.M, sc.num_vehicles)
         states = self.kernels.reset(keys)
         log.positions[:, 0] = np.asarray(self.kernels.positions(states))
-        log_prior = jnp.broadcast_to(self.uniform_prior, (b, self.n) + self.uniform_prior.shape)
-        hold = jnp.zeros((b, self.n), jnp.int32)
+        log_prior, hold = self.initial_beliefs(b)
         committed = jnp.zeros((b,), bool)
         planner = self.planner is not None
         job = self.search_job() if planner else None
@@ -245,7 +255,7 @@ class ClosedLoop:
                     break
                 live_idx = np.flatnonzero(live)
                 t0 = time.perf_counter()
-                seen = self.kernels.perceive(self.model, states, log_prior, hold, self.fixed, self.target, self.oracle)
+                seen = self.perceive(states, log_prior, hold)
                 log_prior, branches, probs, hold = seen.log_post, seen.branches, seen.maneuver_probs, seen.hold
                 actions = np.array(self.kernels.fallback(states), np.int32)
                 pieces = []
