@@ -6,8 +6,8 @@ time (first call) apart from the median run time over repeats, for several B, of
 the closed loop runs (the prediction in index form, ``predict.Branches``) and, for
 comparison, of the same step writing out every branch's means and Cholesky factors
 (``predict.recognize``, what the evaluation reads), and of the closed loop's step with the
-observed-speed along-road model (``intent.longitudinal``; the same demonstrations in the
-cruise frame, the model's spread fitted on their windows). ``--configs`` also times the closed
+observed-speed and fitted-linear along-road models (``intent.longitudinal``; the same
+demonstrations in the cruise frame, each model fitted on their windows). ``--configs`` also times the closed
 loop's own perception kernel (``ClosedLoop.perceive``: filter, mismatch scores and
 response, prediction) on shipped scenarios, with their fitted tubes, on the windows of trials
 driven 25 steps with the fallback action.
@@ -86,8 +86,9 @@ def main():
                            seeds=np.arange(len(lens)), maneuver_names=tubes.SYNTHETIC_MANEUVERS,
                            control_period=0.2)
     train = make_windows(demos, WINDOW, HORIZON)
-    speed_model = flt.make_intent_model(cruise_lib, WINDOW, successors=successors).replace(
-        speed=lo.fit_speed_model(cruise_lib, train.obs, train.future, train.label, train.future_mask))
+    cruise_model = flt.make_intent_model(cruise_lib, WINDOW, successors=successors)
+    fit = lambda gain: lo.fit_speed_model(cruise_lib, train.obs, train.future, train.label, train.future_mask,
+                                          fit_gain=gain)
 
     def branches_of(m):
         def step(log_prior, window):
@@ -97,7 +98,9 @@ def main():
 
     dense = lambda p, w: pr.recognize(model, p, w, args.scheme, horizon=HORIZON, max_branches=BRANCHES)
     steps = {name: jax.jit(jax.vmap(jax.vmap(f))) for name, f in (
-        ("branches", branches_of(model)), ("dense", dense), ("observed_speed", branches_of(speed_model)))}
+        ("branches", branches_of(model)), ("dense", dense),
+        ("observed_speed", branches_of(cruise_model.replace(speed=fit(False)))),
+        ("fitted_linear", branches_of(cruise_model.replace(speed=fit(True)))))}
     out = {"machine": machine(), "scheme": args.scheme, "window": WINDOW, "horizon": HORIZON,
            "branches": BRANCHES, "maneuvers": lib.num_maneuvers, "tube_length": TUBE_LENGTH,
            "agents": AGENTS, "by_trials": {}}
@@ -120,7 +123,8 @@ def main():
     big = out["by_trials"]["1000"]
     out.update(compile_s=big["branches"]["compile_s"], median_ms=big["branches"]["median_ms"],
                dense_median_ms=big["dense"]["median_ms"],
-               observed_speed_median_ms=big["observed_speed"]["median_ms"], trials=1000)
+               observed_speed_median_ms=big["observed_speed"]["median_ms"],
+               fitted_linear_median_ms=big["fitted_linear"]["median_ms"], trials=1000)
     out["closed_loop"] = {}
     for config in filter(None, args.configs.split(",")):
         row = out["closed_loop"][config] = closed_loop_perceive(config, 1000, args.repeats)

@@ -144,7 +144,7 @@ class IntentConfig:
     max_branches: int = _f(16, 1, 4096)
     successors: tuple[str, ...] = ("forward", "hold")
     frame: TubeFrame = TubeFrame.START  # "cruise": lane change and recorded only
-    longitudinal: Longitudinal = Longitudinal.TUBE  # "observed_speed": cruise frame; "observed_pace": start frame
+    longitudinal: Longitudinal = Longitudinal.TUBE  # "observed_speed", "fitted_linear": cruise frame; "observed_pace": start frame
     medoid_sample: int = _f(512, 2, 1_000_000, doc="exact medoid up to this many "
                             "demonstrations of a maneuver, else the medoid of a seeded subset")
 
@@ -391,8 +391,8 @@ def _validate(cfg: ScenarioConfig) -> None:
     i = cfg.intent
     _require(i.frame == "start" or cfg.kind == "lane_change",
              f"intent.frame = 'cruise' needs a straight road (kind lane_change or recorded), not {cfg.kind}")
-    _require(i.longitudinal != "observed_speed" or i.frame == "cruise",
-             f"intent.longitudinal = 'observed_speed' needs intent.frame = 'cruise' (a road axis to move "
+    _require(not Longitudinal(i.longitudinal).speed_model or i.frame == "cruise",
+             f"intent.longitudinal = {str(i.longitudinal)!r} needs intent.frame = 'cruise' (a road axis to move "
              f"along), got {i.frame!r}")
     _require(i.longitudinal != "observed_pace" or i.frame == "start",
              f"intent.longitudinal = 'observed_pace' needs intent.frame = 'start' (tubes that carry the "

@@ -132,7 +132,7 @@ def test_config_requires_the_cruise_frame():
     with pytest.raises(ConfigError, match="intent.longitudinal"):
         replace(cfg, intent=dataclasses.replace(cfg.intent, longitudinal="observed_speed"))
     lane = load_config("lane_change")
-    assert lane.intent.longitudinal == "observed_speed"
+    assert lane.intent.longitudinal == "fitted_linear"
 
 
 def test_prediction_is_jittable_and_batched(lib):
@@ -144,6 +144,115 @@ def test_prediction_is_jittable_and_batched(lib):
     out = np.asarray(step(windows))
     one = np.asarray(pr.recognize(model, prior, windows[3], horizon=H, max_branches=4)[1].mean)
     np.testing.assert_allclose(out[3], one, atol=TOL)
+
+
+# --- the fitted linear model (intent.longitudinal = "fitted_linear") -------------------------------
+
+
+def brute_deviations(win, u):
+    """e_j = u . (x_j - x_w) + v dt (w - j), j = 1..w - 2, by explicit loops (1-based j)."""
+    w = len(win)
+    v_dt = float((win[-1] - win[-2]) @ u)
+    return np.array([float((win[j - 1] - win[-1]) @ u) + v_dt * (w - j) for j in range(1, w - 1)])
+
+
+def quadratic_tracks(accel, rng, lateral_noise=0.0):
+    """Tracks along AXIS at 10 m/s with constant along-road accelerations ``accel`` (n,)."""
+    t = np.arange(W - 1 + 12 + H)[None, :] * 0.2
+    s = 10.0 * t + 0.5 * np.asarray(accel)[:, None] * t**2
+    u, n = np.asarray(AXIS), np.array([-AXIS[1], AXIS[0]])
+    d = rng.normal(0.0, lateral_noise, s.shape) if lateral_noise else 0.0
+    return s[..., None] * u + np.asarray(d)[..., None] * n + 3.0
+
+
+def test_gain_is_the_least_squares_fit_of_the_residuals(lib):
+    rng = np.random.default_rng(5)
+    n = 12
+    tracks = quadratic_tracks(rng.normal(0, 1.0, n), rng) + rng.normal(0, 0.05, (n, W - 1 + 12 + H, 2))
+    lengths = rng.integers(3, 13, n)
+    maneuver = np.arange(n) % 3
+    obs, future, pair = lo.track_windows(tracks, lengths, W, H)
+    label = np.broadcast_to(maneuver[:, None], pair.shape)
+    sm = lo.fit_speed_model(lib, obs[pair], future[pair], label[pair], fit_gain=True)
+    u = np.asarray(AXIS)
+    feats, resid, man = [], [], []
+    for k in range(n):
+        for j in range(lengths[k]):
+            win = tracks[k, j:j + W]
+            feats.append(brute_deviations(win, u))
+            v_dt = float((win[-1] - win[-2]) @ u)
+            resid.append([float((tracks[k, j + W - 1 + t] - win[-1]) @ u) - v_dt * t for t in range(1, H + 1)])
+            man.append(maneuver[k])
+    feats, resid, man = np.array(feats), np.array(resid), np.array(man)
+    want = np.linalg.lstsq(feats, resid, rcond=None)[0]                       # (W - 2, H)
+    assert np.asarray(sm.gain).shape == (W - 2, H)
+    np.testing.assert_allclose(np.asarray(sm.gain), want, rtol=1e-4, atol=1e-4)
+    left = resid - feats @ want
+    var = np.stack([np.mean(left[man == m] ** 2, 0) for m in range(3)]) + lib.cov_floor
+    np.testing.assert_allclose(np.asarray(sm.along_var), var, rtol=1e-4)
+    # The jitted deviations are the loops' (float32 positions of O(100) m).
+    win = jnp.asarray(tracks[0, :W], jnp.float32)
+    np.testing.assert_allclose(np.asarray(lo.speed_deviations(lib, win)), brute_deviations(tracks[0, :W], u),
+                               atol=TOL)
+
+
+def test_constant_deceleration_is_predicted_exactly(lib):
+    """Hand-solved: drivers at constant along-road accelerations. The window's deviation from
+    its newest-speed line is linear in the acceleration, and so is the future, so a gain fitted
+    on some drivers predicts a new one (braking at 1.5 m/s^2) exactly, where the newest speed
+    alone is off by a t dt (t + 1) / 2 after t steps. The lateral noise stays across the road."""
+    rng = np.random.default_rng(6)
+    train = quadratic_tracks(rng.uniform(-2.0, 2.0, 8), rng, lateral_noise=0.02)
+    lengths = np.full(8, 10)
+    obs, future, pair = lo.track_windows(train, lengths, W, H)
+    label = np.broadcast_to((np.arange(8) % 3)[:, None], pair.shape)
+    fitted = lo.fit_speed_model(lib, obs[pair], future[pair], label[pair], fit_gain=True)
+    plain = lo.fit_speed_model(lib, obs[pair], future[pair], label[pair])
+    assert plain.gain is None
+    np.testing.assert_allclose(np.asarray(fitted.along_var), lib.cov_floor, atol=1e-6)   # no residual left
+    test = quadratic_tracks(np.array([-1.5]), rng)[0]
+    window = jnp.asarray(test[4:4 + W], jnp.float32)
+    u, dt = np.asarray(AXIS), 0.2
+    t = np.arange(1, H + 1)
+    truth = (test[4 + W - 1 + t] - test[4 + W - 1]) @ u
+    along = lambda sm: np.asarray(lo.speed_motion(lib, sm, window, H)) @ u
+    np.testing.assert_allclose(along(fitted), truth, atol=2e-3)
+    np.testing.assert_allclose(truth - along(plain), -1.5 * dt * dt * t * (t + 1) / 2, atol=2e-3)
+    # Across the road no motion is added by either model.
+    n = np.array([-AXIS[1], AXIS[0]])
+    np.testing.assert_allclose(np.asarray(lo.speed_motion(lib, fitted, window, H)) @ n, 0.0, atol=1e-4)
+
+
+def test_zero_gain_is_the_observed_speed_and_a_wrong_gain_is_refused(lib):
+    along_var = jnp.asarray(np.random.default_rng(3).uniform(0.1, 2.0, (3, H)), jnp.float32)
+    plain = lo.SpeedModel(along_var=along_var, windows=jnp.ones(3, jnp.int32))
+    zero = plain.replace(gain=jnp.zeros((W - 2, H), jnp.float32))
+    base = flt.make_intent_model(lib, W, successors=["curve", "hold", "east"])
+    window = jnp.asarray(np.cumsum(np.random.default_rng(4).normal(1.0, 0.3, (W, 2)), 0) + 50.0, jnp.float32)
+    log_post = flt.filter_step(base, flt.uniform_log_prior(lib), window).log_post
+    a = pr.predict(base.replace(speed=plain), log_post, window, horizon=H, max_branches=8)
+    b = pr.predict(base.replace(speed=zero), log_post, window, horizon=H, max_branches=8)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match=r"gain has shape \(2, 5\)"):
+        lo.speed_motion(lib, plain.replace(gain=jnp.zeros((W - 2, H - 1))), window, H)
+
+
+def test_fitted_motion_is_differentiable_in_the_window(lib):
+    """The along-road motion is linear in the window: jax.jacobian equals central differences."""
+    rng = np.random.default_rng(7)
+    sm = lo.SpeedModel(along_var=jnp.ones((3, H)), windows=jnp.ones(3, jnp.int32),
+                       gain=jnp.asarray(rng.normal(0, 1.0, (W - 2, H)), jnp.float32))
+    window = np.cumsum(rng.normal(1.0, 0.3, (W, 2)), 0)
+    f = lambda x: lo.speed_motion(lib, sm, x, H)
+    jac = np.asarray(jax.jacobian(f)(jnp.asarray(window, jnp.float32)))           # (H, 2, W, 2)
+    step = 1e-2
+    for j in range(W):
+        for c in range(2):
+            e = np.zeros_like(window)
+            e[j, c] = step
+            fd = (np.asarray(f(jnp.asarray(window + e, jnp.float32))) - np.asarray(f(jnp.asarray(window - e, jnp.float32)))) / (2 * step)
+            np.testing.assert_allclose(jac[:, :, j, c], fd, atol=2e-3)
 
 
 # --- the observed-pace model (start frame) ----------------------------------------------------------

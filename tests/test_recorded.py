@@ -215,7 +215,8 @@ def test_refined_parameters_are_carried_by_pfts(fitted, files, tmp_path, monkeyp
 
     monkeypatch.setattr(intent_eval.flt, "library_intent_model", spy)
     # The observed-speed spread is fitted on world rollouts first; the spy stops before it is used.
-    monkeypatch.setattr(intent_eval, "fit_speed", lambda cfg, lib: "not used")
+    monkeypatch.setattr(intent_eval, "speed_training_windows", lambda cfg: ())
+    monkeypatch.setattr(intent_eval, "fit_speed_model", lambda lib, *a, **k: "not used")
     with pytest.raises(KeyboardInterrupt):
         intent_eval.evaluate(load_config("lane_change"), lib=back.replace(names=NAMES))
     assert seen["temperature"] == 4.0

@@ -57,7 +57,7 @@ from ..intent.longitudinal import SpeedModel, fit_speed_model
 from ..intent.perception import horizon_periods
 from ..intent.tubes import TubeLibrary
 from ..intent.windows import Windows, make_windows
-from ..options import TrackFrame
+from ..options import Longitudinal, TrackFrame
 from . import real_eval
 
 EVAL_CHUNK = 2048
@@ -80,7 +80,7 @@ def recognizer_outcomes(cfg: ScenarioConfig, lib: TubeLibrary, windows: Windows,
                         progress: bool | None = None, speed: SpeedModel | None = None) -> mt.Outcomes:
     """:func:`jaxrisk.intent.metrics.window_outcomes` of the config's recognizer on every
     window, EVAL_CHUNK windows per call, with a progress bar; ``speed``: the observed-speed
-    model's spread (``intent.longitudinal = "observed_speed"``)."""
+    model (``intent.longitudinal = "observed_speed"`` or ``"fitted_linear"``)."""
     i = cfg.intent
     model = intent_model(cfg, lib, speed=speed)
     n = len(windows.label)
@@ -175,15 +175,17 @@ def _errors(err: np.ndarray, mask: np.ndarray, rows: np.ndarray) -> dict:
 
 
 def training_speed(cfg: ScenarioConfig, lib: TubeLibrary, train: TrackSet | None) -> SpeedModel | None:
-    """With ``intent.longitudinal = "observed_speed"``, its along-road spread fitted on the
-    windows of the labelled training tracks (:mod:`jaxrisk.intent.longitudinal`); else None."""
-    if cfg.intent.longitudinal != "observed_speed":
+    """With ``intent.longitudinal = "observed_speed"`` or ``"fitted_linear"``, the model fitted on
+    the windows of the labelled training tracks (:mod:`jaxrisk.intent.longitudinal`); else None."""
+    along = Longitudinal(cfg.intent.longitudinal)
+    if not along.speed_model:
         return None
     if train is None:
-        raise ValueError("intent.longitudinal = 'observed_speed' fits its along-road spread on the "
-                         "training tracks: give --train-tracks or --split")
+        raise ValueError(f"intent.longitudinal = {str(along)!r} is fitted on the training tracks: "
+                         "give --train-tracks or --split")
     win = training_windows(cfg, train)
-    return fit_speed_model(lib, win.obs, win.future, win.label, win.future_mask)
+    return fit_speed_model(lib, win.obs, win.future, win.label, win.future_mask,
+                           fit_gain=along == Longitudinal.FITTED_LINEAR)
 
 
 def training_windows(cfg: ScenarioConfig, train: TrackSet) -> Windows:

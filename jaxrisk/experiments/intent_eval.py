@@ -28,8 +28,8 @@ world demonstrations drawn with ``experiment.demo_seed``:
   the two is the baseline (``cv_best_fde_m``). ``fde_by_maneuver`` / ``nll_by_maneuver``: FDE and
   NLL over the pairs of each true maneuver. Every scheme is run and the difference is reported.
   ``longitudinal``: the held-out scores of the along-road models (``intent.longitudinal``,
-  :mod:`jaxrisk.intent.longitudinal`) that apply on a simulated world (cruise frame: tube and
-  observed_speed; start frame: tube and observed_pace); every
+  :mod:`jaxrisk.intent.longitudinal`) that apply on a simulated world (cruise frame: tube,
+  observed_speed and fitted_linear; start frame: tube and observed_pace); every
   other held-out number is the configured model's. The paper protocol scores the tubes' own
   along-road motion: its trajectories are independent per-clock draws from the tubes, whose
   point-to-point steps are not a velocity (``observed_speed_end_displacement_error_m`` is the
@@ -48,11 +48,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import ScenarioConfig
+from ..options import Longitudinal
 from ..intent import filter as flt
 from ..intent import predict as pr
 from ..intent import tubes
-from ..intent.from_config import fit_library, fit_speed, horizon_periods
-from ..intent.longitudinal import pace_model
+from ..intent.from_config import fit_library, horizon_periods, speed_training_windows
+from ..intent.longitudinal import fit_speed_model, pace_model
 from ..intent.metrics import pair_metrics
 from ..world import demos as world_demos
 from .results import IntentEvaluation
@@ -207,14 +208,16 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     # Every number below is the configured along-road model's (intent.longitudinal); the held-out
     # protocol also scores the others that apply (``longitudinal``).
     start_frame = tuple(lib.cruise_axis) == tubes.START_FRAME
-    speed = fit_speed(cfg, lib) if cfg.simulated and not start_frame else None
-    if i.longitudinal == "observed_speed" and speed is None:
-        raise ValueError("intent.longitudinal = 'observed_speed': jaxrisk intent scores it on a simulated world in the "
-                         "cruise frame; score recorded tracks with jaxrisk evaluate --train-tracks/--split")
+    speed_fit = cfg.simulated and not start_frame
+    if Longitudinal(i.longitudinal).speed_model and not speed_fit:
+        raise ValueError(f"intent.longitudinal = {str(i.longitudinal)!r}: jaxrisk intent scores it on a simulated "
+                         "world in the cruise frame; score recorded tracks with jaxrisk evaluate --train-tracks/--split")
     # The along-road models that apply to this library: name -> (speed, pace) of the model.
     along = {"tube": (None, None)}
-    if speed is not None:
-        along["observed_speed"] = (speed, None)
+    if speed_fit:
+        train = speed_training_windows(cfg)
+        along["observed_speed"] = (fit_speed_model(lib, *train), None)
+        along["fitted_linear"] = (fit_speed_model(lib, *train, fit_gain=True), None)
     if start_frame:
         along["observed_pace"] = (None, pace_model(lib, i.window))
     model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
@@ -233,9 +236,9 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     paper = paper_protocol(cfg, paper_model, jax.random.fold_in(key, 0), tests, "marginal")
     paper["likelihood_cov"] = paper["prediction_cov"] = "marginal"
     paper["default_model"] = paper_protocol(cfg, model.replace(speed=None, pace=None), jax.random.fold_in(key, 0), tests)
-    if speed is not None:
+    if speed_fit:
         paper["observed_speed_end_displacement_error_m"] = paper_protocol(
-            cfg, paper_model.replace(speed=speed), jax.random.fold_in(key, 0), tests,
+            cfg, paper_model.replace(speed=along["observed_speed"][0]), jax.random.fold_in(key, 0), tests,
             "marginal")["end_displacement_error_m"]
     schemes = heldout_protocol(cfg, model, jax.random.fold_in(key, 1), tracks, lengths, maneuver)
     heldout = dict(schemes[i.scheme])

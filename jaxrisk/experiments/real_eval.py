@@ -24,7 +24,8 @@ Protocol (``real_eval``; writes ``real_eval.json``):
   to the keep_lane accuracy: a recognizer that calls every window a lane change has
   latency -6 s.
 - Along-road model. ``observed_speed``: the fitted tubes with the observed-speed along-road
-  model (:mod:`jaxrisk.intent.longitudinal`, its spread fitted on every training window).
+  model (:mod:`jaxrisk.intent.longitudinal`, its spread fitted on every training window);
+  ``fitted_linear``: the same plus its linear gain, fitted on those windows.
 - Baselines. Constant velocity (last two points) for ADE/FDE; a lateral-speed threshold
   classifier: v = (y_newest - y_oldest) / ((w - 1) * 1 s), change_left when v > theta,
   change_right when v < -theta, else keep_lane, with theta maximising balanced accuracy
@@ -183,9 +184,9 @@ def real_eval(root=DATA_ROOT, *, window: int = WINDOW, horizon: int = HORIZON,
                                 **(REFINE_QUICK if quick else REFINE))
     every = wn.make_windows(demos, window, horizon, 1)
     before = make_intent_model(lib, window, successors=list(SUCCESSORS))
-    speed = fit_speed_model(lib, every.obs, every.future, every.label, every.future_mask)
+    fit = lambda gain: fit_speed_model(lib, every.obs, every.future, every.label, every.future_mask, fit_gain=gain)
     models = {"before": before, "after": rf.refined_model(refined, report, window, list(SUCCESSORS)),
-              "observed_speed": before.replace(speed=speed)}
+              "observed_speed": before.replace(speed=fit(False)), "fitted_linear": before.replace(speed=fit(True))}
     result = {"models": {}}
     for name, model in models.items():
         out = mt.window_outcomes(model, test)
@@ -242,7 +243,7 @@ def format_result(result: dict) -> str:
              f"{'detect':>8s}{'lat.med':>8s}"]
     fmt = lambda d, k, spec: format(d[k], spec) if d.get(k) is not None else "-".rjust(
         int(spec.split(".")[0]))
-    for name in ("before", "after", "observed_speed", "threshold"):
+    for name in ("before", "after", "observed_speed", "fitted_linear", "threshold"):
         for rec, d in result["models"][name].items():
             lines.append(f"{name + ' ' + rec:18s}{fmt(d, 'accuracy', '7.3f')}"
                          f"{fmt(d, 'brier', '7.3f')}{fmt(d, 'maneuver_nll', '7.2f')}"

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..config import ScenarioConfig
 from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
-from ..options import TrackFrame
+from ..options import Longitudinal, TrackFrame
 from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, library_intent_model
 from .longitudinal import SpeedModel, fit_speed_model, pace_model, track_windows
@@ -126,24 +126,33 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
     # A recorded config has no world to calibrate on: its recognizer reports no mismatch.
     if (cfg.mismatch.enabled and cfg.simulated) if calibrate is None else calibrate:
         model = model.replace(mismatch=calibrate_mismatch(cfg, model))
-    if i.longitudinal == "observed_speed":
+    if Longitudinal(i.longitudinal).speed_model:
         if speed is None and not cfg.simulated:
-            raise ValueError(f"{cfg.name}: intent.longitudinal = 'observed_speed' on recorded tracks needs its "
-                             "along-road spread fitted on training tracks (jaxrisk evaluate --train-tracks/--split)")
+            raise ValueError(f"{cfg.name}: intent.longitudinal = {str(i.longitudinal)!r} on recorded tracks needs "
+                             "it fitted on training tracks (jaxrisk evaluate --train-tracks/--split)")
         model = model.replace(speed=fit_speed(cfg, lib) if speed is None else speed)
     elif i.longitudinal == "observed_pace":
         model = model.replace(pace=pace_model(lib, i.window))
     return model
 
 
-def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary) -> SpeedModel:
-    """The observed-speed model's along-road spread (:mod:`jaxrisk.intent.longitudinal`) on the
-    demonstration drivers (``experiment.demo_seed``, the tubes' own), each continued h steps."""
+def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary, fit_gain: bool | None = None) -> SpeedModel:
+    """The observed-speed model (:mod:`jaxrisk.intent.longitudinal`) fitted on the demonstration
+    drivers: with ``fit_gain`` (default: ``intent.longitudinal = "fitted_linear"``) its linear
+    gain and spread, else its spread alone."""
+    if fit_gain is None:
+        fit_gain = cfg.intent.longitudinal == Longitudinal.FITTED_LINEAR
+    return fit_speed_model(lib, *speed_training_windows(cfg), fit_gain=fit_gain)
+
+
+def speed_training_windows(cfg: ScenarioConfig):
+    """(obs (N, w, 2), future (N, h, 2), label (N,)): every window of the demonstration drivers
+    (``experiment.demo_seed``, the tubes' own), each continued h steps."""
     e, h = cfg.experiment, horizon_periods(cfg)
     demos, tracks = demonstration_rollouts(cfg, e.demo_seed, e.demos_per_maneuver, h)
     obs, future, pair = track_windows(tracks, demos.lengths, cfg.intent.window, h)
     label = np.broadcast_to(demos.maneuver[:, None], pair.shape)
-    return fit_speed_model(lib, obs[pair], future[pair], label[pair])
+    return obs[pair], future[pair], label[pair]
 
 
 def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:

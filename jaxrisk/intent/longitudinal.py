@@ -18,6 +18,17 @@ covariance is ``along_var u u^T + lat n n^T``, with lat the tube's displacement 
 across the road (n perpendicular to u) and no cross term (the tubes' along-road spread,
 which the cross term came from, is replaced).
 
+``"fitted_linear"``: as ``"observed_speed"``, plus the part of the along-road motion that the
+window's own speed changes predict. With e_j = u . (x_j - x_w) + v dt (w - j), j = 1..w - 2,
+the window's deviation from a line at its newest speed (zero for a driver at constant speed),
+a branch moves along the road by v t dt + sum_j gain[j, t] e_j, t = 1..h: a linear predictor of
+the window (so differentiable, and constant velocity when gain = 0) whose gain is fitted by
+least squares on the training windows' residuals r_t above, pooled over maneuvers because the
+motion is the agent's, shared by all its branches. Its spread is ``along_var`` of the residuals
+that remain (the same second moment). It is why the actuation noise of the simulated drivers
+(smooth, 4-31 s periods) and a braking driver's deceleration are partly predictable from the
+window, where the newest speed alone is not.
+
 ``"observed_pace"`` (start frame: the left turn, whose maneuvers are speed profiles, so the
 tube's along-track motion cannot simply be replaced by a constant speed). A tube clock is one
 control period of the DTW reference driver, and DTW aligns every demonstration onto that
@@ -62,10 +73,14 @@ class SpeedModel:
       along_var: (M, h) float32, m^2: variance of the along-road position t = 1..h steps ahead
                  of a branch of maneuver M (the maneuver of its current state), module docstring.
       windows:   (M,) int32, training windows each row was estimated from.
+      gain:      (w - 2, h) float32, the ``fitted_linear`` model's least-squares gain of the
+                 window's deviations e_j (module docstring), or None: the newest speed alone
+                 (``observed_speed``).
     """
 
     along_var: jax.Array
     windows: jax.Array
+    gain: jax.Array | None = None
 
 
 def _axes(lib: TubeLibrary, dtype):
@@ -88,10 +103,29 @@ def along_motion(lib: TubeLibrary, speed, horizon: int) -> jax.Array:
     return speed * steps[:, None] * jnp.asarray(lib.cruise_axis, speed.dtype)
 
 
-def speed_motion(lib: TubeLibrary, window, horizon: int) -> jax.Array:
-    """(h, 2) :func:`along_motion` at the :func:`observed_speed`: the along-road motion every
-    branch of the agent adds to its lateral displacement."""
-    return along_motion(lib, observed_speed(lib, window), horizon)
+def speed_deviations(lib: TubeLibrary, window) -> jax.Array:
+    """(w - 2,) e_j = u . (x_j - x_w) + v dt (w - j): the window's along-road deviation from a
+    line through its newest point at its newest speed (module docstring)."""
+    u, _ = _axes(lib, window.dtype)
+    return _deviations(window @ u, jnp)
+
+
+def speed_motion(lib: TubeLibrary, speed: SpeedModel, window, horizon: int) -> jax.Array:
+    """(h, 2) the along-road motion every branch of the agent adds to its lateral displacement:
+    :func:`along_motion` at the :func:`observed_speed`, plus with ``speed.gain`` the fitted
+    linear part ``gain^T e`` along the road axis."""
+    motion = along_motion(lib, observed_speed(lib, window), horizon)
+    if speed.gain is None:
+        return motion
+    _check_gain(speed, window.shape[0], horizon)
+    u, _ = _axes(lib, window.dtype)
+    return motion + (speed_deviations(lib, window) @ speed.gain)[:, None] * u
+
+
+def _check_gain(speed: SpeedModel, window: int, horizon: int) -> None:
+    if speed.gain.shape != (max(window - 2, 0), horizon):
+        raise ValueError(f"SpeedModel.gain has shape {speed.gain.shape}, the prediction needs "
+                         f"({max(window - 2, 0)}, {horizon}) for {window}-point windows: refit it")
 
 
 def speed_futures(lib: TubeLibrary, speed: SpeedModel, disp, cov):
@@ -109,8 +143,10 @@ def speed_futures(lib: TubeLibrary, speed: SpeedModel, disp, cov):
     return lateral[..., None] * n, new_cov
 
 
-def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None) -> SpeedModel:
-    """Residual statistics of the observed speed on training windows (host-side, NumPy).
+def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None, *,
+                    fit_gain: bool = False) -> SpeedModel:
+    """Residual statistics of the observed speed on training windows (host-side, NumPy), and
+    with ``fit_gain`` the ``fitted_linear`` model's gain (module docstring).
 
     obs (N, w, 2) windows, newest last; future (N, h, 2) the positions 1..h steps after each;
     label (N,) maneuver; future_mask (N, h) bool, False where a future step is padding (None:
@@ -123,6 +159,16 @@ def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None) -> S
     v_dt = newest - obs[:, -2] @ u
     t = np.arange(1, future.shape[1] + 1)
     resid = future @ u - newest[:, None] - v_dt[:, None] * t               # (N, h)
+    gain = None
+    if fit_gain:
+        dev = _deviations(obs @ u, np)
+        gain = np.zeros((dev.shape[1], len(t)))
+        for step in range(len(t)):
+            rows = mask[:, step]
+            # rcond: directions the windows barely span (a fleet at exactly constant speed) get
+            # no gain rather than one fitted to rounding.
+            gain[:, step] = np.linalg.lstsq(dev[rows], resid[rows, step], rcond=GAIN_RCOND)[0]
+        resid = resid - dev @ gain
     var = np.zeros((lib.num_maneuvers, len(t)))
     for m in range(lib.num_maneuvers):
         sel = mask & (label == m)[:, None]
@@ -132,7 +178,18 @@ def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None) -> S
                              f"{int(np.argmin(count)) + 1} steps ahead to fit its along-road spread")
         var[m] = np.sum(np.where(sel, resid, 0.0) ** 2, 0) / count
     windows = np.array([int((label == m).sum()) for m in range(lib.num_maneuvers)])
-    return SpeedModel(along_var=jnp.asarray(var + lib.cov_floor, jnp.float32), windows=jnp.asarray(windows, jnp.int32))
+    return SpeedModel(along_var=jnp.asarray(var + lib.cov_floor, jnp.float32), windows=jnp.asarray(windows, jnp.int32),
+                      gain=None if gain is None else jnp.asarray(gain, jnp.float32))
+
+
+GAIN_RCOND = 1e-6
+"""Relative singular-value cutoff of the gain's least squares."""
+
+
+def _deviations(along, xp):
+    """(..., w - 2) :func:`speed_deviations` of along-road positions (..., w); xp: jnp or np."""
+    back = xp.arange(along.shape[-1] - 1, 1, -1, dtype=along.dtype)
+    return along[..., :-2] - along[..., -1:] + (along[..., -1:] - along[..., -2:-1]) * back
 
 
 def track_windows(tracks, lengths, window: int, horizon: int):

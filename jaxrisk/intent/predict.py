@@ -238,7 +238,7 @@ def predict_branches(model: IntentModel, log_post, window, horizon: int = 24, ep
     idx, prob, valid, pruned_mass = select_branches(log_post, eps, max_branches)
     dtype = lib.mean.dtype
     along = (cruise_motion(lib, window, horizon) if model.speed is None
-             else longitudinal.speed_motion(lib, window, horizon))
+             else longitudinal.speed_motion(lib, model.speed, window, horizon))
     if model.pace is not None:
         idx = longitudinal.pace_bins(model.pace, lib, window, idx) * lib.num_maneuvers * lib.max_length + idx
     return Branches(prob=prob, state=idx, valid=valid, pruned_mass=pruned_mass, position=window[-1],
