@@ -25,9 +25,9 @@ a branch moves along the road by v t dt + sum_j gain[j, t] e_j, t = 1..h: a line
 the window (so differentiable, and constant velocity when gain = 0) whose gain is fitted by
 least squares on the training windows' residuals r_t above, pooled over maneuvers because the
 motion is the agent's, shared by all its branches. Its spread is ``along_var`` of the residuals
-that remain (the same second moment). It is why the actuation noise of the simulated drivers
-(smooth, 4-31 s periods) and a braking driver's deceleration are partly predictable from the
-window, where the newest speed alone is not.
+that remain (the same second moment). What it reads is how the speed has been changing: the
+simulated drivers' actuation noise (smooth, periods of 4-31 s) and a braking driver's
+deceleration persist over the horizon, which the newest speed alone ignores.
 
 ``"observed_pace"`` (start frame: the left turn, whose maneuvers are speed profiles, so the
 tube's along-track motion cannot simply be replaced by a constant speed). A tube clock is one
@@ -143,6 +143,10 @@ def speed_futures(lib: TubeLibrary, speed: SpeedModel, disp, cov):
     return lateral[..., None] * n, new_cov
 
 
+GAIN_RCOND = 1e-6
+"""Relative singular-value cutoff of the gain's least squares."""
+
+
 def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None, *,
                     fit_gain: bool = False) -> SpeedModel:
     """Residual statistics of the observed speed on training windows (host-side, NumPy), and
@@ -180,10 +184,6 @@ def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None, *,
     windows = np.array([int((label == m).sum()) for m in range(lib.num_maneuvers)])
     return SpeedModel(along_var=jnp.asarray(var + lib.cov_floor, jnp.float32), windows=jnp.asarray(windows, jnp.int32),
                       gain=None if gain is None else jnp.asarray(gain, jnp.float32))
-
-
-GAIN_RCOND = 1e-6
-"""Relative singular-value cutoff of the gain's least squares."""
 
 
 def _deviations(along, xp):
