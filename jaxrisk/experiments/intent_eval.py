@@ -48,13 +48,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import ScenarioConfig
-from ..options import Longitudinal
 from ..intent import filter as flt
 from ..intent import predict as pr
 from ..intent import tubes
 from ..intent.from_config import fit_library, horizon_periods, speed_training_windows
 from ..intent.longitudinal import fit_speed_model, pace_model
 from ..intent.metrics import pair_metrics
+from ..options import Longitudinal
 from ..world import demos as world_demos
 from .results import IntentEvaluation
 
