@@ -255,6 +255,27 @@ def test_fitted_motion_is_differentiable_in_the_window(lib):
             np.testing.assert_allclose(jac[:, :, j, c], fd, atol=2e-3)
 
 
+@pytest.mark.slow
+def test_fitted_gain_beats_the_newest_speed_on_held_out_lane_change_drivers():
+    """The shipped lane change: fitted on the demonstration drivers, scored on the held-out ones
+    (``experiment.heldout_seed``) along the road 4.8 s ahead. Measured: 1.41 m against 1.51 m."""
+    from jaxrisk.intent.from_config import speed_training_windows
+
+    cfg = load_config("lane_change")
+    lib = clean_library(lengths=(6, 5, 7)).replace(cruise_axis=(1.0, 0.0))
+    train = speed_training_windows(cfg)
+    obs, future, _ = speed_training_windows(cfg, cfg.experiment.heldout_seed)
+    h = future.shape[1]
+
+    def along_error(sm):
+        motion = jax.jit(jax.vmap(lambda w: lo.speed_motion(lib, sm, w, h)))(jnp.asarray(obs))
+        return float(np.mean(np.abs(future[:, -1, 0] - obs[:, -1, 0] - np.asarray(motion)[:, -1, 0])))
+
+    fitted = along_error(lo.fit_speed_model(lib, *train, fit_gain=True))
+    newest = along_error(lo.fit_speed_model(lib, *train))
+    assert fitted < 0.97 * newest, (fitted, newest)
+
+
 # --- the observed-pace model (start frame) ----------------------------------------------------------
 
 

@@ -145,11 +145,11 @@ def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary, fit_gain: bool | None = Non
     return fit_speed_model(lib, *speed_training_windows(cfg), fit_gain=fit_gain)
 
 
-def speed_training_windows(cfg: ScenarioConfig):
+def speed_training_windows(cfg: ScenarioConfig, seed: int | None = None):
     """(obs (N, w, 2), future (N, h, 2), label (N,)): every window of the demonstration drivers
-    (``experiment.demo_seed``, the tubes' own), each continued h steps."""
+    (``seed``, default ``experiment.demo_seed``: the tubes' own), each continued h steps."""
     e, h = cfg.experiment, horizon_periods(cfg)
-    demos, tracks = demonstration_rollouts(cfg, e.demo_seed, e.demos_per_maneuver, h)
+    demos, tracks = demonstration_rollouts(cfg, e.demo_seed if seed is None else seed, e.demos_per_maneuver, h)
     obs, future, pair = track_windows(tracks, demos.lengths, cfg.intent.window, h)
     label = np.broadcast_to(demos.maneuver[:, None], pair.shape)
     return obs[pair], future[pair], label[pair]
