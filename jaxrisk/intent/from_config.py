@@ -136,13 +136,12 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
     return model
 
 
-def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary, fit_gain: bool | None = None) -> SpeedModel:
-    """The observed-speed model (:mod:`jaxrisk.intent.longitudinal`) fitted on the demonstration
-    drivers: with ``fit_gain`` (default: ``intent.longitudinal = "fitted_linear"``) its linear
-    gain and spread, else its spread alone."""
-    if fit_gain is None:
-        fit_gain = cfg.intent.longitudinal == Longitudinal.FITTED_LINEAR
-    return fit_speed_model(lib, *speed_training_windows(cfg), fit_gain=fit_gain)
+def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary) -> SpeedModel:
+    """The config's speed model (:mod:`jaxrisk.intent.longitudinal`) fitted on the demonstration
+    drivers: with ``intent.longitudinal = "fitted_linear"`` its linear gain and spread, else its
+    spread alone."""
+    return fit_speed_model(lib, *speed_training_windows(cfg),
+                           fit_gain=cfg.intent.longitudinal == Longitudinal.FITTED_LINEAR)
 
 
 def speed_training_windows(cfg: ScenarioConfig, seed: int | None = None):

@@ -159,13 +159,14 @@ def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None, *,
     u, _ = (np.asarray(a, np.float64) for a in _axes(lib, jnp.float32))
     obs, future, label = np.asarray(obs, np.float64), np.asarray(future, np.float64), np.asarray(label)
     mask = np.ones(future.shape[:2], bool) if future_mask is None else np.asarray(future_mask, bool)
-    newest = obs[:, -1] @ u                                                # (N,)
-    v_dt = newest - obs[:, -2] @ u
+    along = obs @ u                                                        # (N, w)
+    newest = along[:, -1]
+    v_dt = newest - along[:, -2]
     t = np.arange(1, future.shape[1] + 1)
     resid = future @ u - newest[:, None] - v_dt[:, None] * t               # (N, h)
     gain = None
     if fit_gain:
-        dev = _deviations(obs @ u, np)
+        dev = _deviations(along, np)
         gain = np.zeros((dev.shape[1], len(t)))
         for step in range(len(t)):
             rows = mask[:, step]
