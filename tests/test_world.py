@@ -9,7 +9,7 @@ from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
 from jaxrisk.world import drivers
 from jaxrisk.world.demos import generate_demonstrations, load_demonstrations, save_demonstrations
-from jaxrisk.world.dynamics import Kinematics, Limits, step_kinematics
+from jaxrisk.world.dynamics import Kinematics, Limits, acc_accel, idm_accel, step_kinematics
 from jaxrisk.world.env import DrivingEnv
 from jaxrisk.world.geometry import make_route, position
 from jaxrisk.world.scenario import Scenario
@@ -255,6 +255,49 @@ def test_driver_whose_gap_never_comes_takes_the_forced_merge_gap_at_its_latest_t
     start, _ = _start_time(sc, state, 5)
     assert start > 1e8
     assert g.accepted_ttc_s.lo == 1.5 and g.accepted_gap_m.lo == 1.0
+
+
+def _acc_reference(v, gap, v_l, v0, T, s0, a, b, c=0.99):
+    """Kesting, Treiber & Helbing (2010), eqs. 3, 8 and 9, with the leader's acceleration zero."""
+    s_star = s0 + max(0.0, v * T + v * (v - v_l) / (2 * math.sqrt(a * b)))
+    a_idm = a * (1 - (v / v0) ** 4 - (s_star / gap) ** 2)
+    a_cah = 0.0 if v_l * (v - v_l) <= 0 else -(v - v_l) ** 2 / (2 * gap)
+    if a_idm >= a_cah:
+        return a_idm
+    return (1 - c) * a_idm + c * (a_cah + b * math.tanh((a_idm - a_cah) / b))
+
+
+@pytest.mark.parametrize("v, gap, v_l", [(8.4, 3.3, 11.0),   # merged ahead, pulling away: gentle
+                                          (9.0, 6.0, 7.0),    # closing on a slower leader
+                                          (9.0, 80.0, 9.0),   # far: the IDM's own value
+                                          (0.0, 2.0, 3.0)])
+def test_acc_model_against_the_published_formulas(v, gap, v_l):
+    got = float(acc_accel(jnp.float32(v), jnp.float32(gap), jnp.float32(v_l), 9.0, 1.6, 4.0, 3.0, 2.0))
+    assert got == pytest.approx(_acc_reference(v, gap, v_l, 9.0, 1.6, 4.0, 3.0, 2.0), rel=1e-5, abs=1e-5)
+    # The heuristic only ever softens the IDM's braking, and a leader pulling away costs no more
+    # than about the comfortable deceleration (the IDM brakes at over 40 m/s^2 in the first case).
+    assert got >= float(idm_accel(v, gap, v_l, 9.0, 1.6, 4.0, 3.0, 2.0)) - 1e-5
+    if v_l > v:
+        assert got > -2.0 - 0.01 * 50
+
+
+def test_a_driver_who_has_left_a_lane_stops_following_it(lane_change_cfg):
+    """An agent that changed from the ego's lane into the left lane, the ego overtaking it in the
+    lane it left (2 m ahead, centre to centre): mid-move it still attends both lanes and brakes for
+    the ego at the deceleration limit; once its move is complete it cruises (free road: IDM's
+    acceleration at its desired speed is 0)."""
+    cfg = lane_change_cfg
+    w = cfg.world.lane_width_m
+    sc, state = _lane_scene(cfg, agent_s=10.0, agent_v=9.0, ttc=2.0)
+    duration = float(state.style.lc_duration_s[3])
+    state = state.replace(kin=state.kin.replace(s=state.kin.s.at[0].set(12.0)),
+                          maneuver=state.maneuver.at[3].set(drivers.CHANGE_LEFT),
+                          lane_start=state.lane_start.at[3].set(0.0), lane_target=state.lane_target.at[3].set(w))
+    agent_accel = lambda st: float(sc.agent_controls(st)[0][3])
+    mid = state.replace(t=jnp.float32(0.5 * duration), lc_start_s=state.lc_start_s.at[3].set(0.0))
+    done = state.replace(t=jnp.float32(duration + 0.2), lc_start_s=state.lc_start_s.at[3].set(0.0))
+    assert agent_accel(mid) < -0.5 * cfg.world.max_decel_mps2
+    assert agent_accel(done) == pytest.approx(0.0, abs=1e-5)
 
 
 def test_no_move_before_onset(lane_change_cfg):

@@ -63,3 +63,27 @@ def idm_accel(v, gap, v_leader, desired_speed, headway_s, min_gap, max_accel, co
     s_star = min_gap + jnp.maximum(0.0, v * headway_s + v * dv / (2.0 * jnp.sqrt(max_accel * comfort_decel)))
     free = 1.0 - (v / jnp.maximum(desired_speed, 0.1)) ** 4
     return max_accel * (free - (s_star / jnp.maximum(gap, 0.1)) ** 2)
+
+
+ACC_COOLNESS = 0.99
+"""c of the ACC model (Kesting, Treiber & Helbing 2010, their recommended value): how far the
+driver trusts that a leader which is not closing in will not brake."""
+
+
+def acc_accel(v, gap, v_leader, desired_speed, headway_s, min_gap, max_accel, comfort_decel=2.0,
+              coolness=ACC_COOLNESS):
+    """The ACC model's acceleration (Kesting, Treiber & Helbing 2010, the "enhanced IDM"): the IDM's
+    (:func:`idm_accel`), unless the constant-acceleration heuristic finds the situation less
+    critical, in which case the two are blended so that the braking stays near ``comfort_decel``.
+
+    The IDM brakes at its full interaction term for any small gap, even behind a vehicle that
+    pulls away, so a car that merges a few metres ahead of a driver made it brake at the
+    deceleration limit; a human driver (and the ACC model) brakes gently, since the gap is opening.
+    The heuristic takes the leader's acceleration as zero (it is not observed): for a leader that
+    is not slower, a_CAH = 0; for a slower one, a_CAH = -(v - v_leader)^2 / (2 gap), the
+    deceleration that matches its speed within the gap."""
+    a_idm = idm_accel(v, gap, v_leader, desired_speed, headway_s, min_gap, max_accel, comfort_decel)
+    closing = jnp.maximum(v - v_leader, 0.0)
+    a_cah = -closing**2 / (2.0 * jnp.maximum(gap, 0.1))
+    blend = (1.0 - coolness) * a_idm + coolness * (a_cah + comfort_decel * jnp.tanh((a_idm - a_cah) / comfort_decel))
+    return jnp.where(a_idm >= a_cah, a_idm, blend)

@@ -22,7 +22,7 @@ from flax import struct
 from ..config import ScenarioConfig
 from . import drivers
 from .drivers import DriverStyle, uniform
-from .dynamics import Kinematics, Limits, idm_accel, step_kinematics
+from .dynamics import Kinematics, Limits, acc_accel, idm_accel, step_kinematics
 from .geometry import make_route, position
 
 FAR = 1e4  # gap to an absent leader (m)
@@ -254,14 +254,20 @@ class Scenario:
             # Agents choose their maneuvers without regard to the ego (the paper's model), but
             # their car following brakes for whatever is ahead, the ego included: a human
             # driver does not rear-end the car in front whatever their intention.
-            # An agent follows in its own lane, and in the target lane too once its move began.
+            # An agent follows in its own lane, in the target lane too once its move began, and
+            # in the target lane alone once the move is complete: a driver who has left a lane
+            # does not brake for the traffic passing in it (before, a faster car overtaking in the
+            # lane an agent had left made it brake at full deceleration for a car that was not in
+            # its way, the largest error left to the predictor; README, *Along-road model*).
             started = state.t >= state.lc_start_s
+            moved = state.t >= state.lc_start_s + style.lc_duration_s
+            lane_a = jnp.where(moved, state.lane_target, state.lane_start)
             lane_b = jnp.where(started, state.lane_target, state.lane_start)
 
             def follow(i):
-                gap, v_lead = self._leader(i, kin, state.lane_start[i], lane_b[i], state.mask,
+                gap, v_lead = self._leader(i, kin, lane_a[i], lane_b[i], state.mask,
                                            AGENT_FOLLOW_HALF * self.lane_width)
-                return idm_accel(kin.v[i], gap, v_lead, style.desired_speed[i], style.headway_s[i],
+                return acc_accel(kin.v[i], gap, v_lead, style.desired_speed[i], style.headway_s[i],
                                  g.follow_min_gap_m, self.limits.max_accel)
 
             accel = jax.vmap(follow)(jnp.arange(self.num_vehicles))
