@@ -7,7 +7,10 @@ the closed loop runs (the prediction in index form, ``predict.Branches``) and, f
 comparison, of the same step writing out every branch's means and Cholesky factors
 (``predict.recognize``, what the evaluation reads), and of the closed loop's step with the
 observed-speed and fitted-linear along-road models (``intent.longitudinal``; the same
-demonstrations in the cruise frame, each model fitted on their windows). ``--configs`` also times the closed
+demonstrations in the cruise frame, each model fitted on their windows) and with the traffic model
+(the fitted-linear one plus the car-following law at its starting parameters, each agent among the
+trial's two others: the law runs whether or not a vehicle is ahead, so its cost does not depend on
+the parameters). ``--configs`` also times the closed
 loop's own perception kernel (``ClosedLoop.perceive``: filter, mismatch scores and
 response, prediction) on shipped scenarios, with their fitted tubes, on the windows of trials
 driven 25 steps with the fallback action.
@@ -91,16 +94,27 @@ def main():
                                           fit_gain=gain)
 
     def branches_of(m):
-        def step(log_prior, window):
+        def step(log_prior, window, traffic=None):
             log_post = flt.filter_step(m, log_prior, window, args.scheme).log_post
-            return pr.predict_branches(m, log_post, window, horizon=HORIZON, max_branches=BRANCHES)
+            return pr.predict_branches(m, log_post, window, horizon=HORIZON, max_branches=BRANCHES, traffic=traffic)
         return step
+
+    follow = lo.car_following(cruise_lib, lane_width=3.5, vehicle_length=4.5, max_decel=7.0)
+    traffic_step = branches_of(cruise_model.replace(speed=fit(True).replace(follow=follow)))
+    others = np.array([[b for b in range(AGENTS) if b != a] for a in range(AGENTS)])
+
+    def traffic_trial(log_prior, windows):
+        """(A, M, L), (A, w, 2): every agent among the trial's other agents."""
+        valid = jnp.ones(AGENTS - 1, bool)
+        traffic = jax.vmap(lambda ws: lo.traffic_from_windows(cruise_lib, ws, valid))(windows[others])
+        return jax.vmap(traffic_step)(log_prior, windows, traffic)
 
     dense = lambda p, w: pr.recognize(model, p, w, args.scheme, horizon=HORIZON, max_branches=BRANCHES)
     steps = {name: jax.jit(jax.vmap(jax.vmap(f))) for name, f in (
         ("branches", branches_of(model)), ("dense", dense),
         ("observed_speed", branches_of(cruise_model.replace(speed=fit(False)))),
         ("fitted_linear", branches_of(cruise_model.replace(speed=fit(True)))))}
+    steps["traffic"] = jax.jit(jax.vmap(traffic_trial))
     out = {"machine": machine(), "scheme": args.scheme, "window": WINDOW, "horizon": HORIZON,
            "branches": BRANCHES, "maneuvers": lib.num_maneuvers, "tube_length": TUBE_LENGTH,
            "agents": AGENTS, "by_trials": {}}
@@ -124,7 +138,8 @@ def main():
     out.update(compile_s=big["branches"]["compile_s"], median_ms=big["branches"]["median_ms"],
                dense_median_ms=big["dense"]["median_ms"],
                observed_speed_median_ms=big["observed_speed"]["median_ms"],
-               fitted_linear_median_ms=big["fitted_linear"]["median_ms"], trials=1000)
+               fitted_linear_median_ms=big["fitted_linear"]["median_ms"],
+               traffic_median_ms=big["traffic"]["median_ms"], trials=1000)
     out["closed_loop"] = {}
     for config in filter(None, args.configs.split(",")):
         row = out["closed_loop"][config] = closed_loop_perceive(config, 1000, args.repeats)

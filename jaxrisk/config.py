@@ -144,7 +144,7 @@ class IntentConfig:
     max_branches: int = _f(16, 1, 4096)
     successors: tuple[str, ...] = ("forward", "hold")
     frame: TubeFrame = TubeFrame.START  # "cruise": lane change and recorded only
-    longitudinal: Longitudinal = Longitudinal.TUBE  # "observed_speed", "fitted_linear": cruise frame; "observed_pace": start frame
+    longitudinal: Longitudinal = Longitudinal.TUBE  # "observed_speed", "fitted_linear", "traffic": cruise frame; "observed_pace": start frame
     medoid_sample: int = _f(512, 2, 1_000_000, doc="exact medoid up to this many "
                             "demonstrations of a maneuver, else the medoid of a seeded subset")
 
@@ -376,6 +376,9 @@ def _validate(cfg: ScenarioConfig) -> None:
              f"intent.successors has {len(i.successors)} entries for {len(a.maneuvers)} maneuvers")
     for k, s in enumerate(i.successors):
         _require(s in a.maneuvers or s == "hold", f"intent.successors[{k}] = {s!r} is not a maneuver or 'hold'")
+    _require(i.longitudinal != "traffic" or cfg.kind == "lane_change",
+             f"intent.longitudinal = 'traffic' needs the vehicles around each driver, which only the lane-change "
+             f"world records (kind lane_change), not kind {cfg.kind}")
     if cfg.kind == ScenarioKind.RECORDED:
         # Recorded data: any maneuver names; nothing is simulated or planned.
         return

@@ -45,18 +45,21 @@ class Longitudinal(Option):
     (cruise at the window's mean speed plus the tube's along-road deviation), or the agent's
     own newest speed with the spread of its residuals on the training drivers (cruise frame),
     that speed plus a linear predictor of the window's speed changes fitted on those drivers
-    (cruise frame), or the tube run at the agent's observed pace (start frame)."""
+    (cruise frame), that plus a car-following law against the vehicles ahead in each branch's
+    lanes (cruise frame, simulated worlds), or the tube run at the agent's observed pace (start
+    frame)."""
 
     TUBE = "tube"
     OBSERVED_SPEED = "observed_speed"
     FITTED_LINEAR = "fitted_linear"
+    TRAFFIC = "traffic"
     OBSERVED_PACE = "observed_pace"
 
     @property
     def speed_model(self) -> bool:
         """The model is a :class:`jaxrisk.intent.longitudinal.SpeedModel` fitted on training
         drivers (cruise frame)."""
-        return self in (Longitudinal.OBSERVED_SPEED, Longitudinal.FITTED_LINEAR)
+        return self in (Longitudinal.OBSERVED_SPEED, Longitudinal.FITTED_LINEAR, Longitudinal.TRAFFIC)
 
 
 class TrackFrame(Option):

@@ -232,3 +232,41 @@ def test_risk_sweep_reuses_table1_rows(tmp_path, sweep_dir, left_turn_cfg, lt_mo
     assert {p.name: p.read_bytes() for p in (tmp_path / "chunks" / row).iterdir()} == before
     strip = lambda r: {k: v for k, v in r.to_json().items() if k != "planning_time_ms"}
     assert strip(sweep.rows[0]) == strip(next(r for r in results.rows if r.risk_bound == 0.01))
+
+
+def test_closed_loop_traffic_model_sees_every_other_vehicle(lane_change_cfg, lc_demos):
+    """The loop's batched perception with intent.longitudinal = "traffic": each agent's along-road
+    motion is the law's against the other vehicles' windows, the ego's included (computed here one
+    agent at a time), and the law does act on some of them (a vehicle ahead in their lanes)."""
+    import dataclasses
+
+    from jaxrisk.config import replace
+    from jaxrisk.experiments.backends import trial_keys
+    from jaxrisk.intent import longitudinal as lo
+    from jaxrisk.intent.perception import horizon_periods
+
+    cfg = replace(lane_change_cfg, intent=dataclasses.replace(lane_change_cfg.intent, longitudinal="traffic"),
+                  mismatch=dataclasses.replace(lane_change_cfg.mismatch, enabled=False))
+    lib = fit_library(cfg, lc_demos)
+    h, w = horizon_periods(cfg), cfg.intent.window
+    world = cfg.world
+    speed = lo.SpeedModel(along_var=jnp.ones((3, h)), windows=jnp.ones(3, jnp.int32),
+                          gain=jnp.zeros((w - 2, h), jnp.float32),
+                          follow=lo.car_following(lib, world.lane_width_m, world.vehicle_length_m, world.max_decel_mps2))
+    model = intent_model(cfg, lib, calibrate=False, speed=speed)
+    loop = ClosedLoop(cfg, model, PlannerSpec("ours", 0.001), search_workers=0)
+    states = loop.kernels.reset(trial_keys(0, 0, 4))
+    for _ in range(30):
+        states = loop.kernels.step(states, jnp.zeros(4, jnp.int32))
+    cruise = np.asarray(loop.perceive(states, *loop.initial_beliefs(4)).branches.cruise)      # (B, n, M, h, 2)
+    hist, mask = np.asarray(states.history), np.asarray(states.mask)
+    acted = 0
+    for b in range(4):
+        for j in range(loop.n):
+            others = [v for v in range(loop.n + 1) if v != j + 1]
+            tr = lo.traffic_from_windows(lib, hist[b, others], mask[b, others])
+            want = np.asarray(lo.speed_motion(lib, speed, jnp.asarray(hist[b, j + 1]), h, tr))
+            np.testing.assert_allclose(cruise[b, j], want, atol=1e-3)
+            free = np.asarray(lo.speed_motion(lib, speed.replace(follow=None), jnp.asarray(hist[b, j + 1]), h))
+            acted += int(np.abs(want - free).max() > 1e-2)
+    assert acted > 0

@@ -133,6 +133,10 @@ def test_config_requires_the_cruise_frame():
         replace(cfg, intent=dataclasses.replace(cfg.intent, longitudinal="observed_speed"))
     lane = load_config("lane_change")
     assert lane.intent.longitudinal == "fitted_linear"
+    assert replace(lane, intent=dataclasses.replace(lane.intent, longitudinal="traffic")).intent.longitudinal == "traffic"
+    gps = load_config("gps_lane_changes")
+    with pytest.raises(ConfigError, match="intent.longitudinal = 'traffic'"):
+        replace(gps, intent=dataclasses.replace(gps.intent, longitudinal="traffic"))
 
 
 def test_prediction_is_jittable_and_batched(lib):
@@ -258,7 +262,7 @@ def test_fitted_motion_is_differentiable_in_the_window(lib):
 @pytest.mark.slow
 def test_fitted_gain_beats_the_newest_speed_on_held_out_lane_change_drivers():
     """The shipped lane change: fitted on the demonstration drivers, scored on the held-out ones
-    (``experiment.heldout_seed``) along the road 4.8 s ahead. Measured: 1.41 m against 1.51 m."""
+    (``experiment.heldout_seed``) along the road 4.8 s ahead. Measured: 0.97 m against 1.12 m."""
     from jaxrisk.intent.from_config import speed_training_windows
 
     cfg = load_config("lane_change")
@@ -399,3 +403,165 @@ def test_left_turn_driver_faster_than_every_demonstration_is_predicted_at_its_ow
         best = int(np.argmax(np.asarray(pred.prob)))
         err[name] = np.linalg.norm(np.asarray(pred.mean)[best, 11] - truth[12])
     assert err["pace"] < 2.0 and err["tube"] > 6.0   # measured: 1.7 m and 9.0 m
+
+
+# --- the traffic model's car-following law ----------------------------------------------------------
+
+LANES = np.array([0.0, 3.5, -3.5])   # lane offsets of the three maneuvers (keep, left, right)
+
+
+def law(lib, **params):
+    base = dict(accel=1.5, decel=2.0, headway=1.5, min_gap=2.0)
+    base.update(params)
+    return lo.car_following(lib, 3.5, 4.5, 7.0, **base).replace(lane_offset=jnp.asarray(LANES, jnp.float32))
+
+
+def road_window(speed, lateral=0.0, start=20.0, w=W):
+    """A w-point window driving ``speed`` along AXIS at ``lateral`` (m, left of it), newest at ``start``."""
+    u, n = np.asarray(AXIS), np.array([-AXIS[1], AXIS[0]])
+    along = start - speed * 0.2 * np.arange(w - 1, -1, -1)
+    return jnp.asarray(along[:, None] * u + lateral * n, jnp.float32)
+
+
+def traffic(rows):
+    """Traffic from (along, lateral, speed) rows in the road frame of AXIS."""
+    u, n = np.asarray(AXIS), np.array([-AXIS[1], AXIS[0]])
+    rows = np.asarray(rows, np.float64).reshape(-1, 3)
+    return lo.Traffic(position=jnp.asarray(rows[:, :1] * u + rows[:, 1:2] * n, jnp.float32),
+                      speed=jnp.asarray(rows[:, 2], jnp.float32), valid=jnp.ones(len(rows), bool))
+
+
+def reference_law(f, x0, y0, v0, moved, rows, offset, horizon, dt=0.2):
+    """Float64 loops: the law of the module docstring for one maneuver's lanes."""
+    a, b, T, s0 = (float(getattr(f, k)) for k in lo.FOLLOW_PARAMS)
+    sub = dt / f.substeps
+    lanes = [y0] + ([y0 + offset] if np.sign(offset) * moved > f.move_gate else [])
+    followed = [list(r) for r in rows if any(abs(r[1] - y) < f.half_width for y in lanes)]
+
+    def q_of(x, v):
+        q = 0.0
+        for xk, _, vk in followed:
+            if xk - x > 0:
+                s_star = s0 + max(0.0, v * T + v * (v - vk) / (2 * np.sqrt(a * b)))
+                q = max(q, (s_star / max(xk - x - f.vehicle_length, 0.1)) ** 2)
+        return q
+
+    keep = 1.0 - min(q_of(x0, v0), 1.0)
+    x, v, out = x0, v0, []
+    for t in range(horizon):
+        for _ in range(f.substeps):
+            acc = np.clip(a * (1 - keep * (v / max(v0, 0.1)) ** 4 - q_of(x, v)), -f.max_decel, a)
+            v_new = max(v + acc * sub, 0.0)
+            x += 0.5 * (v + v_new) * sub
+            v = v_new
+            for r in followed:
+                r[0] += r[2] * sub
+        out.append(x - x0 - v0 * (t + 1) * dt)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("moved", [0.0, 0.5])
+def test_traffic_law_against_a_float64_reference(lib, moved):
+    """A driver at 10 m/s, a slower car 25 m ahead in its lane, a faster one overtaking from behind
+    in the lane to its left, one far ahead two lanes right: each maneuver's lanes pick its leaders,
+    and the left lane counts once the window has moved toward it (``moved`` m)."""
+    f = law(lib)
+    rows = [(45.0, 0.0, 7.0), (12.0, 3.5, 16.0), (60.0, -7.0, 5.0)]
+    window = road_window(10.0, start=20.0) + jnp.asarray(moved * np.linspace(-1.0, 0.0, W)[:, None]
+                                                          * np.array([-AXIS[1], AXIS[0]]), jnp.float32)
+    h = 20
+    got = np.asarray(lo.follow_deviation(lib, f, window, traffic(rows), h))      # (M, h)
+    y0 = 0.0
+    for m, offset in enumerate(LANES):
+        want = reference_law(f, 20.0, y0, 10.0, moved, rows, offset, h)
+        np.testing.assert_allclose(got[m], want, atol=5e-3)
+    # The slower leader brakes every maneuver; the overtaking car adds to change_left's once moved.
+    assert np.all(got[:, -1] < -1.0)
+    if moved:
+        assert got[1, -1] < got[0, -1] - 0.5
+
+
+def test_a_branch_behind_a_stopped_leader_stops_short_of_it(lib):
+    f = law(lib, accel=1.0, decel=2.0)
+    h = 75                                                    # 15 s: time to stop from 12 m/s
+    dev = np.asarray(lo.follow_deviation(lib, f, road_window(12.0), traffic([(60.0, 0.0, 0.0)]), h))[0]
+    position = 20.0 + 12.0 * 0.2 * np.arange(1, h + 1) + dev
+    speed = np.diff(np.concatenate([[20.0], position])) / 0.2
+    assert np.all(position <= 60.0 - f.vehicle_length + 1e-3)     # never reaches the stopped car's bumper
+    assert speed[-1] < 0.05 and np.all(speed >= -1e-3)     # float32 positions: 1e-4 m steps
+    assert 60.0 - f.vehicle_length - position[-1] < 3 * float(f.min_gap)
+
+
+def test_a_follower_in_balance_keeps_its_speed(lib):
+    """Hand-solved: a leader 30 m ahead at the driver's own 10 m/s (q = (17 / 25.5)^2 < 1). The
+    balancing free-road speed makes the law's acceleration zero, and with the gap and the speeds
+    unchanged it stays zero."""
+    f = law(lib)
+    dev = np.asarray(lo.follow_deviation(lib, f, road_window(10.0), traffic([(50.0, 0.0, 10.0)]), H))
+    np.testing.assert_allclose(dev, 0.0, atol=1e-4)
+
+
+def test_no_vehicle_ahead_in_the_lanes_gives_the_fitted_linear_prediction_bit_for_bit(lib):
+    rng = np.random.default_rng(8)
+    gain = jnp.asarray(rng.normal(0, 0.1, (W - 2, H)), jnp.float32)
+    fitted = lo.SpeedModel(along_var=jnp.ones((3, H)), windows=jnp.ones(3, jnp.int32), gain=gain)
+    with_law = fitted.replace(follow=law(lib))
+    base = flt.make_intent_model(lib, W, successors=["curve", "hold", "east"])
+    window = road_window(9.0) + jnp.asarray(rng.normal(0, 0.05, (W, 2)), jnp.float32)
+    log_post = flt.filter_step(base, flt.uniform_log_prior(lib), window).log_post
+    fut = pr.future_tables(base.replace(speed=fitted), H)
+    # Behind it, and ahead but two lanes over: nothing for any maneuver to follow.
+    others = traffic([(5.0, 0.0, 14.0), (30.0, 7.0, 3.0), (30.0, -7.0, 3.0)])
+    plain = pr.predict_branches(base.replace(speed=fitted), log_post, window, H, max_branches=8).dense(fut)
+    for tr in (others, None):
+        got = pr.predict_branches(base.replace(speed=with_law), log_post, window, H, max_branches=8,
+                                  traffic=tr).dense(fut)
+        for x, y in zip(jax.tree.leaves(plain), jax.tree.leaves(got)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_law_is_differentiable_in_its_parameters(lib):
+    """Gradients of the predicted positions in A, b, T and s0 against central differences."""
+    rows = traffic([(45.0, 0.0, 7.0), (12.0, 3.5, 16.0)])
+    window = road_window(10.0) + jnp.asarray(np.linspace(-0.5, 0.0, W)[:, None] * np.array([-AXIS[1], AXIS[0]]),
+                                             jnp.float32)
+    values = np.array([1.5, 2.0, 1.5, 2.0])
+
+    def total(p):
+        f = law(lib).replace(**{k: p[i] for i, k in enumerate(lo.FOLLOW_PARAMS)})
+        return jnp.sum(lo.follow_deviation(lib, f, window, rows, 15) * jnp.arange(1, 16))
+
+    grad = np.asarray(jax.grad(total)(jnp.asarray(values, jnp.float32)))
+    for i in range(4):
+        e = np.zeros(4)
+        e[i] = 1e-2 * values[i]
+        fd = (float(total(jnp.asarray(values + e, jnp.float32))) - float(total(jnp.asarray(values - e, jnp.float32)))) / (2 * e[i])
+        assert grad[i] == pytest.approx(fd, rel=3e-2, abs=1e-2), (lo.FOLLOW_PARAMS[i], grad[i], fd)
+    assert np.all(np.abs(grad) > 1e-3)
+
+
+def test_fit_recovers_drivers_who_follow_the_law(lib):
+    """Drivers generated by the law at A = 1.2, b = 2.5, T = 1.1, s0 = 3 behind slower leaders: the
+    fit, started at other values, leaves almost none of the along-road residual that the linear
+    model leaves, and finds A and T within 15 %."""
+    rng = np.random.default_rng(11)
+    truth = law(lib, accel=1.2, decel=2.5, headway=1.1, min_gap=3.0)
+    n = 160
+    speed = rng.uniform(8.0, 12.0, n)
+    windows = jnp.stack([road_window(v, start=20.0) for v in speed])
+    ahead, lead_speed = 20.0 + rng.uniform(15.0, 40.0, n), speed - rng.uniform(0.0, 4.0, n)
+    tr = lo.Traffic(position=jnp.asarray(ahead[:, None, None] * np.asarray(AXIS), jnp.float32),
+                    speed=jnp.asarray(lead_speed[:, None], jnp.float32), valid=jnp.ones((n, 1), bool))
+    dev = jax.vmap(lambda w, t: lo.follow_deviation(lib, truth, w, t, H, 0.0))(windows, tr)
+    u = np.asarray(AXIS)
+    t = np.arange(1, H + 1)
+    future = (20.0 + speed[:, None] * 0.2 * t + np.asarray(dev))[..., None] * u
+    label = np.arange(n) % 3
+    # Every maneuver drives in the leader's lane here; the fit starts at the law's defaults.
+    start = law(lib).replace(lane_offset=jnp.zeros(3, jnp.float32))
+    got = lo.fit_traffic_model(lib, np.asarray(windows), future, label, tr, start)
+    linear = lo.fit_speed_model(lib, np.asarray(windows), future, label, fit_gain=True)
+    left = np.asarray(got.along_var)[:, -1] - lib.cov_floor
+    assert np.all(left < 0.02 * (np.asarray(linear.along_var)[:, -1] - lib.cov_floor))
+    assert float(got.follow.accel) == pytest.approx(1.2, rel=0.15)
+    assert float(got.follow.headway) == pytest.approx(1.1, rel=0.15)

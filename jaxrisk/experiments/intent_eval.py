@@ -29,7 +29,8 @@ world demonstrations drawn with ``experiment.demo_seed``:
   NLL over the pairs of each true maneuver. Every scheme is run and the difference is reported.
   ``longitudinal``: the held-out scores of the along-road models (``intent.longitudinal``,
   :mod:`jaxrisk.intent.longitudinal`) that apply on a simulated world (cruise frame: tube,
-  observed_speed and fitted_linear; start frame: tube and observed_pace); every
+  observed_speed and fitted_linear, and on the lane change, whose rollouts record the vehicles
+  around each driver, traffic; start frame: tube and observed_pace); every
   other held-out number is the configured model's. The paper protocol scores the tubes' own
   along-road motion: its trajectories are independent per-clock draws from the tubes, whose
   point-to-point steps are not a velocity (``observed_speed_end_displacement_error_m`` is the
@@ -52,6 +53,8 @@ from ..intent import filter as flt
 from ..intent import predict as pr
 from ..intent import tubes
 from ..intent.from_config import fit_library, horizon_periods, speed_training_windows
+from ..intent import longitudinal
+from ..intent.from_config import fit_traffic
 from ..intent.longitudinal import fit_speed_model, pace_model
 from ..intent.metrics import pair_metrics
 from ..options import Longitudinal
@@ -68,35 +71,45 @@ END_SAMPLES = 16
 # --- held-out world rollouts -------------------------------------------------------------------
 
 
-def heldout_tracks(cfg: ScenarioConfig, seed: int, per_maneuver: int, extra_steps: int):
+def heldout_tracks(cfg: ScenarioConfig, seed: int, per_maneuver: int, extra_steps: int, scene: bool = False):
     """Demonstrations of ``generate_demonstrations(cfg, seed, per_maneuver)``, continued
     (:func:`jaxrisk.world.demos.demonstration_rollouts`).
 
     Returns (tracks (N, w - 1 + T + extra_steps, 2) float32: the w - 1 history points before
     t = 0, then the demonstration's rollout not truncated at its end; lengths (N,);
-    maneuver (N,)).
+    maneuver (N,)), with ``scene`` also the other vehicles' tracks (a
+    :class:`jaxrisk.world.demos.SceneTracks` laid out like the tracks).
     """
-    demos, tracks = world_demos.demonstration_rollouts(cfg, seed, per_maneuver, extra_steps)
-    return tracks, demos.lengths, demos.maneuver
+    demos, tracks, *others = world_demos.demonstration_rollouts(cfg, seed, per_maneuver, extra_steps, scene=scene)
+    return (tracks, demos.lengths, demos.maneuver, *others)
+
+
+def reads_traffic(model: flt.IntentModel) -> bool:
+    """The model's prediction reads the other vehicles (the ``traffic`` along-road model)."""
+    return model.speed is not None and model.speed.follow is not None
 
 
 @functools.partial(jax.jit, static_argnames=("num_steps", "scheme", "horizon", "max_branches",
                                              "k_samples", "cov_mode"))
 def run_tracks(model: flt.IntentModel, tracks, key, num_steps: int, scheme: str, horizon: int,
-               eps: float, max_branches: int, k_samples: int, cov_mode: str = "displacement"):
+               eps: float, max_branches: int, k_samples: int, cov_mode: str = "displacement", scene=None):
     """Filter and predict along tracks (N, T, 2); step j sees window tracks[j:j+w] and the
-    future tracks[j+w:j+w+h] (T >= num_steps + w - 1 + h). All outputs have leading (N, J):
-    maneuver_probs (M,), fallback (), err_mean (h,), err_samples (k, h), nll (h,), err_cv (h,),
-    err_cv_smoothed (h,).
+    future tracks[j+w:j+w+h] (T >= num_steps + w - 1 + h), and with ``scene`` (a SceneTracks,
+    positions (N, T, K, 2)) the other vehicles' last two points (the ``traffic`` model). All
+    outputs have leading (N, J): maneuver_probs (M,), fallback (), err_mean (h,), err_samples
+    (k, h), nll (h,), err_cv (h,), err_cv_smoothed (h,).
     """
     w = model.window.window
 
-    def track(traj, key):
+    def track(traj, key, others, valid):
         def body(log_prior, j):
             window = jax.lax.dynamic_slice_in_dim(traj, j, w)
             future = jax.lax.dynamic_slice_in_dim(traj, j + w, horizon)
-            res, pred = pr.recognize(model, log_prior, window, scheme, horizon, eps,
-                                     max_branches, cov_mode)
+            res = flt.filter_step(model, log_prior, window, scheme)
+            traffic = None if others is None else longitudinal.traffic_from_windows(
+                model.lib, jnp.swapaxes(jax.lax.dynamic_slice_in_dim(others, j + w - 2, 2), 0, 1), valid)
+            fut = pr.future_tables(model, horizon, cov_mode)
+            pred = pr.predict_branches(model, res.log_post, window, horizon, eps, max_branches, traffic).dense(fut)
             metrics = pair_metrics(pred, window, future, jax.random.fold_in(key, j), k_samples)
             return res.log_post, (flt.maneuver_probabilities(res.log_post), res.fallback,
                                   *metrics)
@@ -104,7 +117,9 @@ def run_tracks(model: flt.IntentModel, tracks, key, num_steps: int, scheme: str,
         return jax.lax.scan(body, flt.uniform_log_prior(model.lib), jnp.arange(num_steps))[1]
 
     keys = jax.random.split(key, tracks.shape[0])
-    return jax.vmap(track)(jnp.asarray(tracks, model.lib.mean.dtype), keys)
+    dtype = model.lib.mean.dtype
+    others, valid = (None, None) if scene is None else (jnp.asarray(scene.positions, dtype), scene.valid)
+    return jax.vmap(track)(jnp.asarray(tracks, dtype), keys, others, valid)
 
 
 # --- protocols ---------------------------------------------------------------------------------
@@ -149,15 +164,17 @@ def paper_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tests: int,
 
 
 def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, lengths,
-                     maneuver, cov_mode: str = "displacement", schemes=flt.SCHEMES):
+                     maneuver, cov_mode: str = "displacement", schemes=flt.SCHEMES, scene=None):
+    """``scene``: the other vehicles' tracks (a SceneTracks), read by the ``traffic`` model only."""
     h, dt = horizon_periods(cfg), cfg.world.control_period_s
+    scene = scene if reads_traffic(model) else None
     num_steps = int(lengths.max())
     out = {}
     for scheme in schemes:
         probs, fallback, err_mean, err_samples, nll, err_cv, err_cv_s = (np.asarray(x) for x in run_tracks(
             model, tracks, key, num_steps=num_steps, scheme=scheme, horizon=h,
             eps=cfg.intent.epsilon, max_branches=cfg.intent.max_branches, k_samples=K_SAMPLES,
-            cov_mode=cov_mode))
+            cov_mode=cov_mode, scene=scene))
         pair = np.arange(num_steps)[None, :] < lengths[:, None]
         correct = probs.argmax(-1) == maneuver[:, None]
         onehot = np.eye(probs.shape[-1])[maneuver][:, None, :]
@@ -218,6 +235,8 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
         train = speed_training_windows(cfg)
         along["observed_speed"] = (fit_speed_model(lib, *train), None)
         along["fitted_linear"] = (fit_speed_model(lib, *train, fit_gain=True), None)
+        if cfg.kind == "lane_change":
+            along["traffic"] = (fit_traffic(cfg, lib), None)
     if start_frame:
         along["observed_pace"] = (None, pace_model(lib, i.window))
     model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
@@ -225,7 +244,9 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
     model = with_along(i.longitudinal)
     key = jax.random.PRNGKey(seed)
     h = horizon_periods(cfg)
-    tracks, lengths, maneuver = heldout_tracks(cfg, e.heldout_seed, e.demos_per_maneuver, h)
+    tracks, lengths, maneuver, *scene = heldout_tracks(cfg, e.heldout_seed, e.demos_per_maneuver, h,
+                                                       scene="traffic" in along)
+    scene = scene[0] if scene else None
     # The paper's scripts score eq. 5 with the per-clock Sigma[M][i] and predict with
     # Sigma[M][i+t]; its test trajectories are independent per-clock draws, which that
     # likelihood models exactly. Our default (displacement covariances) is reported beside.
@@ -240,14 +261,15 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
         paper["observed_speed_end_displacement_error_m"] = paper_protocol(
             cfg, paper_model.replace(speed=along["observed_speed"][0]), jax.random.fold_in(key, 0), tests,
             "marginal")["end_displacement_error_m"]
-    schemes = heldout_protocol(cfg, model, jax.random.fold_in(key, 1), tracks, lengths, maneuver)
+    schemes = heldout_protocol(cfg, model, jax.random.fold_in(key, 1), tracks, lengths, maneuver, scene=scene)
     heldout = dict(schemes[i.scheme])
     heldout["scheme_comparison"] = {
         s: {k: schemes[s][k] for k in ("accuracy", "ade_m", "fde_m", "nll", "brier")}
         for s in flt.SCHEMES}
     if len(along) > 1 and cfg.simulated:
         scored = {name: schemes[i.scheme] if name == i.longitudinal else heldout_protocol(
-            cfg, with_along(name), jax.random.fold_in(key, 1), tracks, lengths, maneuver, schemes=(i.scheme,))[i.scheme]
+            cfg, with_along(name), jax.random.fold_in(key, 1), tracks, lengths, maneuver, schemes=(i.scheme,),
+            scene=scene)[i.scheme]
             for name in along}
         keep = ("accuracy", "brier", "ade_m", "fde_m", "min_fde_m", "nll", "cv_best_fde_m", "fde_by_maneuver",
                 "nll_by_maneuver")

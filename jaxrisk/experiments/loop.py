@@ -28,6 +28,7 @@ import numpy as np
 
 from ..config import ScenarioConfig
 from ..intent.filter import IntentModel, uniform_log_prior
+from ..intent.longitudinal import traffic_from_windows
 from ..intent.perception import RecognizerSettings, futures, perceive
 from ..planner.vehicle import make_planning_tables, problem_args
 from ..planner.workers import worker_pool
@@ -141,14 +142,23 @@ def _compiled(cfg: ScenarioConfig, mesh=None) -> Kernels:
         num_m = target.shape[0]
         truth = jax.nn.one_hot(jnp.maximum(states.maneuver[:, 1:], 0), num_m)
         targets = jnp.where(oracle, truth, jnp.broadcast_to(target, truth.shape))
-        agent = lambda p, w, k, tg: perceive(model, settings, p, w, fixed, tg, k)
         # One vmap over every (trial, agent) pair rather than one per axis: under two, XLA fuses
         # the kinematic-support test's matrix product with its minimum into a kernel 5-15x slower
         # (the left turn's step took 80 ms at 1000 trials; README, *The closed loop's perception
         # call*, for the numbers compared).
         b, n = hold.shape
         pairs = lambda x: x.reshape((b * n,) + x.shape[2:])
-        seen = jax.vmap(agent)(pairs(log_prior), pairs(states.history[:, 1:]), pairs(hold), pairs(targets))
+        args = (pairs(log_prior), pairs(states.history[:, 1:]), pairs(hold), pairs(targets))
+        if model.speed is None or model.speed.follow is None:
+            agent = lambda p, w, k, tg: perceive(model, settings, p, w, fixed, tg, k)
+        else:
+            # The traffic model sees every other vehicle, the ego included, from its window.
+            others = np.array([[v for v in range(n + 1) if v != j + 1] for j in range(n)])   # (n, V - 1)
+            windows, valid = states.history[:, others], states.mask[:, others]               # (B, n, V - 1, ...)
+            traffic = jax.vmap(jax.vmap(lambda ws, ok: traffic_from_windows(model.lib, ws, ok)))(windows, valid)
+            agent = lambda p, w, k, tg, tr: perceive(model, settings, p, w, fixed, tg, k, tr)
+            args = args + (jax.tree.map(pairs, traffic),)
+        seen = jax.vmap(agent)(*args)
         return jax.tree.map(lambda x: x.reshape((b, n) + x.shape[1:]), seen)
 
     build = make_planning_tables(sc, cfg.planner.horizon, cfg.planner.decision_clocks, batched=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 import warnings
 
+import jax
 import numpy as np
 
 from ..config import ScenarioConfig
@@ -13,7 +14,8 @@ from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
 from ..options import Longitudinal, TrackFrame
 from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, library_intent_model
-from .longitudinal import SpeedModel, fit_speed_model, pace_model, track_windows
+from .longitudinal import (SpeedModel, car_following, fit_speed_model, fit_traffic_model, pace_model, track_traffic,
+                           track_windows)
 from .mismatch import (MismatchCalibration, conformal_threshold, kinematic_features, support_score, track_scores,
                        track_windows_apply)
 from .perception import horizon_periods
@@ -138,20 +140,42 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
 
 def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary) -> SpeedModel:
     """The config's speed model (:mod:`jaxrisk.intent.longitudinal`) fitted on the demonstration
-    drivers: with ``intent.longitudinal = "fitted_linear"`` its linear gain and spread, else its
-    spread alone."""
+    drivers: with ``intent.longitudinal = "fitted_linear"`` its linear gain and spread, with
+    ``"traffic"`` also its car-following law (:func:`fit_traffic`), else its spread alone."""
+    if cfg.intent.longitudinal == Longitudinal.TRAFFIC:
+        return fit_traffic(cfg, lib)
     return fit_speed_model(lib, *speed_training_windows(cfg),
                            fit_gain=cfg.intent.longitudinal == Longitudinal.FITTED_LINEAR)
 
 
-def speed_training_windows(cfg: ScenarioConfig, seed: int | None = None):
+def fit_traffic(cfg: ScenarioConfig, lib: TubeLibrary, seed: int | None = None) -> SpeedModel:
+    """The ``traffic`` model fitted on the demonstration drivers and the vehicles around them
+    (``seed`` as :func:`speed_training_windows`): the law's lanes from the config's lane width, its
+    bumper gaps from the vehicle length, its braking limited as the world's."""
+    if not cfg.simulated or cfg.kind != "lane_change":
+        raise ValueError(f"{cfg.name}: intent.longitudinal = 'traffic' needs the vehicles around each driver, "
+                         "which only the lane-change world records (recorded tracks: not yet)")
+    w = cfg.world
+    follow = car_following(lib, w.lane_width_m, w.vehicle_length_m, w.max_decel_mps2, substeps=w.substeps)
+    obs, future, label, traffic = speed_training_windows(cfg, seed, scene=True)
+    return fit_traffic_model(lib, obs, future, label, traffic, follow)
+
+
+def speed_training_windows(cfg: ScenarioConfig, seed: int | None = None, scene: bool = False):
     """(obs (N, w, 2), future (N, h, 2), label (N,)): every window of the demonstration drivers
-    (``seed``, default ``experiment.demo_seed``: the tubes' own), each continued h steps."""
+    (``seed``, default ``experiment.demo_seed``: the tubes' own), each continued h steps; with
+    ``scene`` also the other vehicles at each window's newest point (a batched
+    :class:`jaxrisk.intent.longitudinal.Traffic`, (N, V - 1) fields)."""
     e, h = cfg.experiment, horizon_periods(cfg)
-    demos, tracks = demonstration_rollouts(cfg, e.demo_seed if seed is None else seed, e.demos_per_maneuver, h)
+    demos, tracks, *others = demonstration_rollouts(cfg, e.demo_seed if seed is None else seed,
+                                                    e.demos_per_maneuver, h, scene=scene)
     obs, future, pair = track_windows(tracks, demos.lengths, cfg.intent.window, h)
     label = np.broadcast_to(demos.maneuver[:, None], pair.shape)
-    return obs[pair], future[pair], label[pair]
+    out = obs[pair], future[pair], label[pair]
+    if not scene:
+        return out
+    traffic = track_traffic(cfg.world.control_period_s, others[0], demos.lengths, cfg.intent.window)
+    return (*out, jax.tree.map(lambda x: x[pair], traffic))
 
 
 def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:

@@ -29,6 +29,26 @@ that remain (the same second moment). What it reads is how the speed has been ch
 simulated drivers' actuation noise (smooth, periods of 4-31 s) and a braking driver's
 deceleration persist over the horizon, which the newest speed alone ignores.
 
+``"traffic"``: as ``"fitted_linear"``, plus what the traffic ahead does to the agent: per
+maneuver M the branch follows, with the Intelligent Driver Model's interaction term (Treiber et
+al. 2000), the most constraining of the other vehicles whose centre is ahead of it at that moment
+and in its lane (within half a lane width of the agent's lateral offset) or, once the window shows
+the move toward it (``CarFollowing.move_gate``), in the lane M enters (that offset plus the lateral
+displacement of M's tube, ``CarFollowing.lane_offset``). The other vehicles keep their observed
+state: position and newest along-road speed (the ego and the other agents alike; a vehicle that
+is behind now and overtakes becomes a leader once its centre is ahead). The law's free-road speed
+is the one that balances it now: with q = (s*/s)^2 the interaction term at t = 0, the acceleration
+is A [1 - (1 - min(q_0, 1)) (v / v_obs)^4 - q(t)], zero at t = 0 while q_0 <= 1, so the law adds
+what the traffic's evolution does from here (a gap closing on a slower leader, a vehicle that
+overtakes into the lane ahead), while the window's own speed changes stay the linear gain's. With
+no vehicle ahead it adds exactly zero: the prediction is ``"fitted_linear"``'s. It is integrated in
+the frame of the observed-speed line (the state is the position and speed offsets from it), with
+``CarFollowing.substeps`` semi-implicit steps per control period and the world's deceleration
+limit. Its four parameters (A, the comfortable deceleration b, the time headway T, the minimum gap
+s0) are fitted with optax on the training drivers' along-road residuals, alternately with the
+linear gain (:func:`fit_traffic_model`); the spread is the residuals' second moment as above. The
+motion is per maneuver, (M, h, 2): every branch of maneuver M moves with M's row.
+
 ``"observed_pace"`` (start frame: the left turn, whose maneuvers are speed profiles, so the
 tube's along-track motion cannot simply be replaced by a constant speed). A tube clock is one
 control period of the DTW reference driver, and DTW aligns every demonstration onto that
@@ -60,6 +80,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from flax import struct
 
 from .tubes import START_FRAME, TubeLibrary
@@ -81,6 +102,131 @@ class SpeedModel:
     along_var: jax.Array
     windows: jax.Array
     gain: jax.Array | None = None
+    follow: CarFollowing | None = None
+
+
+@struct.dataclass
+class Traffic:
+    """The other vehicles around ONE agent now, K slots (padded; batch axes in front with vmap).
+
+    Fields:
+      position: (K, 2) float32, newest position (m).
+      speed:    (K,) float32, newest along-road speed (m/s, two-point, as :func:`observed_speed`).
+      valid:    (K,) bool, False for padding (an inactive vehicle).
+    """
+
+    position: jax.Array
+    speed: jax.Array
+    valid: jax.Array
+
+
+def traffic_from_windows(lib: TubeLibrary, windows, valid) -> Traffic:
+    """:class:`Traffic` of the other vehicles' windows (K, w >= 2, 2), newest last; valid (K,)."""
+    windows = jnp.asarray(windows, lib.mean.dtype)
+    u, _ = _axes(lib, windows.dtype)
+    return Traffic(position=windows[:, -1], speed=(windows[:, -1] - windows[:, -2]) @ u / lib.control_period,
+                   valid=jnp.asarray(valid, bool))
+
+
+@struct.dataclass
+class CarFollowing:
+    """The ``traffic`` model's car-following law (module docstring).
+
+    Fields:
+      accel:       () float32, A, the law's maximum acceleration (m/s^2).
+      decel:       () float32, b, its comfortable deceleration (m/s^2).
+      headway:     () float32, T, its time headway (s).
+      min_gap:     () float32, s0, its bumper gap at standstill (m).
+      lane_offset: (M,) float32, the lateral displacement of maneuver M's tube from its first to its
+                   last clock (m): the lane its branches enter (0 for keeping the lane).
+      half_width:  static float, a vehicle is in a lane when its centre is within this (m).
+      vehicle_length: static float, bumper gap = centre distance minus this (m).
+      max_decel:   static float, the law's deceleration is clipped here (m/s^2).
+      substeps:    static int, integration steps per control period.
+      move_gate:   static float, the agent attends the lane a maneuver enters once its window has
+                   moved this far toward it (m; the minimum-jerk move drifts a tenth of a lane,
+                   0.35 m, in its first quarter, the lateral actuation noise about 0.09 m over
+                   a 10-point window): before, a waiting lane changer does not follow that lane.
+    """
+
+    accel: jax.Array
+    decel: jax.Array
+    headway: jax.Array
+    min_gap: jax.Array
+    lane_offset: jax.Array
+    half_width: float = struct.field(pytree_node=False, default=1.75)
+    vehicle_length: float = struct.field(pytree_node=False, default=4.5)
+    max_decel: float = struct.field(pytree_node=False, default=7.0)
+    substeps: int = struct.field(pytree_node=False, default=4)
+    move_gate: float = struct.field(pytree_node=False, default=0.2)
+
+
+FOLLOW_PARAMS = ("accel", "decel", "headway", "min_gap")
+"""The law's fitted parameters, all positive (fitted in log space)."""
+
+
+def car_following(lib: TubeLibrary, lane_width: float, vehicle_length: float, max_decel: float, *,
+                  accel=1.5, decel=2.0, headway=1.5, min_gap=2.0, substeps: int = 4) -> CarFollowing:
+    """A law for ``lib``'s maneuvers, its lanes from the tubes (:attr:`CarFollowing.lane_offset`),
+    at the given parameters (defaults: Treiber et al.'s typical values, the fit's start)."""
+    u, n = (np.asarray(a, np.float64) for a in _axes(lib, jnp.float32))
+    mean, last = np.asarray(lib.mean, np.float64), np.asarray(lib.length) - 1
+    offset = (mean[np.arange(lib.num_maneuvers), last] - mean[:, 0]) @ n
+    f = lambda x: jnp.asarray(x, jnp.float32)
+    return CarFollowing(accel=f(accel), decel=f(decel), headway=f(headway), min_gap=f(min_gap),
+                        lane_offset=f(offset), half_width=0.5 * float(lane_width),
+                        vehicle_length=float(vehicle_length), max_decel=float(max_decel), substeps=int(substeps))
+
+
+def follow_deviation(lib: TubeLibrary, follow: CarFollowing, window, traffic: Traffic, horizon: int,
+                     lane_offset=None) -> jax.Array:
+    """(M, h) (or (h,) for one ``lane_offset`` ()) the law's along-road position t = 1..h steps
+    ahead minus the observed-speed line's, for the agent's ``window`` (w, 2) among ``traffic``
+    (module docstring)."""
+    u, n = _axes(lib, window.dtype)
+    x0, y0 = window[-1] @ u, window[-1] @ n
+    v0 = observed_speed(lib, window)
+    ahead = traffic.position @ u - x0
+    yk = traffic.position @ n
+    vk = traffic.speed
+    f = follow
+    root_ab = 2.0 * jnp.sqrt(f.accel * f.decel)
+    h = lib.control_period / f.substeps
+
+    def interaction(v, ahead, lane):
+        """q = (s*/s)^2 of the most constraining vehicle ahead (centre ahead, in a followed lane)."""
+        s_star = f.min_gap + jnp.maximum(0.0, v * f.headway + v * (v - vk) / root_ab)
+        q = (s_star / jnp.maximum(ahead - f.vehicle_length, 0.1)) ** 2
+        return jnp.max(jnp.where(lane & (ahead > 0), q, 0.0), initial=0.0)
+
+    moved = y0 - window[0] @ n
+
+    def one(offset):
+        started = moved * jnp.sign(offset) > f.move_gate
+        lane = traffic.valid & ((jnp.abs(yk - y0) < f.half_width)
+                                | (started & (jnp.abs(yk - (y0 + offset)) < f.half_width)))
+        keep = 1.0 - jnp.minimum(interaction(v0, ahead, lane), 1.0)
+        free_speed = jnp.maximum(v0, 0.1)
+
+        def sub(carry, tau):
+            e, dv = carry                          # offsets from the line x0 + v0 tau, speed v0
+            v = v0 + dv
+            a = f.accel * (1.0 - keep * (v / free_speed) ** 4 - interaction(v, ahead + (vk - v0) * tau - e, lane))
+            a = jnp.clip(a, -f.max_decel, f.accel)
+            dv_new = jnp.maximum(dv + a * h, -v0)
+            return (e + 0.5 * (dv + dv_new) * h, dv_new), None
+
+        def period(carry, t):
+            taus = (t * f.substeps + jnp.arange(f.substeps, dtype=window.dtype)) * h
+            carry, _ = jax.lax.scan(sub, carry, taus)
+            return carry, carry[0]
+
+        zero = jnp.zeros((), window.dtype)
+        return jax.lax.scan(period, (zero, zero), jnp.arange(horizon, dtype=window.dtype))[1]
+
+    if lane_offset is not None:
+        return one(jnp.asarray(lane_offset, window.dtype))
+    return jax.vmap(one)(f.lane_offset.astype(window.dtype))
 
 
 def _axes(lib: TubeLibrary, dtype):
@@ -110,16 +256,25 @@ def speed_deviations(lib: TubeLibrary, window) -> jax.Array:
     return _deviations(window @ u, jnp)
 
 
-def speed_motion(lib: TubeLibrary, speed: SpeedModel, window, horizon: int) -> jax.Array:
+def speed_motion(lib: TubeLibrary, speed: SpeedModel, window, horizon: int, traffic: Traffic | None = None
+                 ) -> jax.Array:
     """(h, 2) the along-road motion every branch of the agent adds to its lateral displacement:
     :func:`along_motion` at the :func:`observed_speed`, plus with ``speed.gain`` the fitted
-    linear part ``gain^T e`` along the road axis."""
+    linear part ``gain^T e`` along the road axis; with ``speed.follow`` (M, h, 2), one row per
+    maneuver, plus the car-following law's :func:`follow_deviation` among ``traffic`` (None: no
+    other vehicle)."""
     motion = along_motion(lib, observed_speed(lib, window), horizon)
     if speed.gain is None:
         return motion
     _check_gain(speed, window.shape[0], horizon)
     u, _ = _axes(lib, window.dtype)
-    return motion + (speed_deviations(lib, window) @ speed.gain)[:, None] * u
+    motion = motion + (speed_deviations(lib, window) @ speed.gain)[:, None] * u
+    if speed.follow is None:
+        return motion
+    if traffic is None:
+        empty = jnp.zeros((0,), window.dtype)
+        traffic = Traffic(position=jnp.zeros((0, 2), window.dtype), speed=empty, valid=jnp.zeros((0,), bool))
+    return motion + follow_deviation(lib, speed.follow, window, traffic, horizon)[..., None] * u
 
 
 def _check_gain(speed: SpeedModel, window: int, horizon: int) -> None:
@@ -156,6 +311,17 @@ def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None, *,
     label (N,) maneuver; future_mask (N, h) bool, False where a future step is padding (None:
     all real), as in :class:`jaxrisk.intent.windows.Windows`. Every (maneuver, step) needs an
     observed future."""
+    resid, dev, mask, label = _residuals(lib, obs, future, label, future_mask)
+    gain = None
+    if fit_gain:
+        gain = _gain(dev, resid, mask)
+        resid = resid - dev @ gain
+    return _speed_model(lib, resid, label, mask, gain)
+
+
+def _residuals(lib: TubeLibrary, obs, future, label, future_mask):
+    """(resid (N, h) the along-road residuals r_t of the newest-speed line, dev (N, w - 2) the
+    windows' deviations e_j, mask (N, h), label (N,)), float64 NumPy."""
     u, _ = (np.asarray(a, np.float64) for a in _axes(lib, jnp.float32))
     obs, future, label = np.asarray(obs, np.float64), np.asarray(future, np.float64), np.asarray(label)
     mask = np.ones(future.shape[:2], bool) if future_mask is None else np.asarray(future_mask, bool)
@@ -163,18 +329,24 @@ def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None, *,
     newest = along[:, -1]
     v_dt = newest - along[:, -2]
     t = np.arange(1, future.shape[1] + 1)
-    resid = future @ u - newest[:, None] - v_dt[:, None] * t               # (N, h)
-    gain = None
-    if fit_gain:
-        dev = _deviations(along, np)
-        gain = np.zeros((dev.shape[1], len(t)))
-        for step in range(len(t)):
-            rows = mask[:, step]
-            # rcond: directions the windows barely span (a fleet at exactly constant speed) get
-            # no gain rather than one fitted to rounding.
-            gain[:, step] = np.linalg.lstsq(dev[rows], resid[rows, step], rcond=GAIN_RCOND)[0]
-        resid = resid - dev @ gain
-    var = np.zeros((lib.num_maneuvers, len(t)))
+    return future @ u - newest[:, None] - v_dt[:, None] * t, _deviations(along, np), mask, label
+
+
+def _gain(dev, resid, mask):
+    """(w - 2, h) least-squares gain of the deviations for the residuals, step by step."""
+    gain = np.zeros((dev.shape[1], resid.shape[1]))
+    for step in range(resid.shape[1]):
+        rows = mask[:, step]
+        # rcond: directions the windows barely span (a fleet at exactly constant speed) get
+        # no gain rather than one fitted to rounding.
+        gain[:, step] = np.linalg.lstsq(dev[rows], resid[rows, step], rcond=GAIN_RCOND)[0]
+    return gain
+
+
+def _speed_model(lib: TubeLibrary, resid, label, mask, gain, follow=None) -> SpeedModel:
+    """The model whose remaining residuals are ``resid`` (N, h): their second moment per
+    (maneuver, step) plus the covariance floor."""
+    var = np.zeros((lib.num_maneuvers, resid.shape[1]))
     for m in range(lib.num_maneuvers):
         sel = mask & (label == m)[:, None]
         count = sel.sum(0)
@@ -184,7 +356,57 @@ def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None, *,
         var[m] = np.sum(np.where(sel, resid, 0.0) ** 2, 0) / count
     windows = np.array([int((label == m).sum()) for m in range(lib.num_maneuvers)])
     return SpeedModel(along_var=jnp.asarray(var + lib.cov_floor, jnp.float32), windows=jnp.asarray(windows, jnp.int32),
-                      gain=None if gain is None else jnp.asarray(gain, jnp.float32))
+                      gain=None if gain is None else jnp.asarray(gain, jnp.float32), follow=follow)
+
+
+FOLLOW_FIT_STEPS = 200
+"""Adam steps per fit of the law (full batch: the training windows are a few tens of thousands)."""
+FOLLOW_FIT_RATE = 0.05
+"""Adam's learning rate on the log parameters (5 % steps)."""
+FOLLOW_ALTERNATIONS = 2
+"""Rounds of (law given the gain, gain given the law)."""
+
+
+def fit_traffic_model(lib: TubeLibrary, obs, future, label, traffic: Traffic, follow: CarFollowing,
+                      future_mask=None) -> SpeedModel:
+    """The ``traffic`` model (module docstring) fitted on training windows: as
+    :func:`fit_speed_model` with ``fit_gain``, and ``traffic`` (batched, (N, K) fields) the other
+    vehicles at each window's newest point. The law starts at ``follow``'s parameters; each
+    round fits it with optax (Adam, full batch) on the residuals the gain leaves, each window
+    under its true maneuver's lanes, then refits the gain on the residuals the law leaves."""
+    resid, dev, mask, label = _residuals(lib, obs, future, label, future_mask)
+    h = resid.shape[1]
+    obs32 = jnp.asarray(obs, jnp.float32)
+    offsets = follow.lane_offset[jnp.asarray(label)]
+    weight = jnp.asarray(mask, jnp.float32) / max(int(mask.sum()), 1)
+    deviation = jax.jit(jax.vmap(lambda f, o, tr, off: follow_deviation(lib, f, o, tr, h, off),
+                                 in_axes=(None, 0, 0, 0)))
+
+    def with_params(log_params):
+        return follow.replace(**{k: jnp.exp(log_params[i]) for i, k in enumerate(FOLLOW_PARAMS)})
+
+    opt = optax.adam(FOLLOW_FIT_RATE)
+
+    @jax.jit
+    def step(log_params, state, target):
+        loss = lambda p: jnp.sum(weight * (target - deviation(with_params(p), obs32, traffic, offsets)) ** 2)
+        value, grad = jax.value_and_grad(loss)(log_params)
+        updates, state = opt.update(grad, state)
+        return optax.apply_updates(log_params, updates), state, value
+
+    gain = _gain(dev, resid, mask)
+    for _ in range(FOLLOW_ALTERNATIONS):
+        log_params = jnp.log(jnp.stack([getattr(follow, k) for k in FOLLOW_PARAMS]))
+        state = opt.init(log_params)
+        target = jnp.asarray(resid - dev @ gain, jnp.float32)
+        for _ in range(FOLLOW_FIT_STEPS):
+            log_params, state, _ = step(log_params, state, target)
+        if not bool(jnp.all(jnp.isfinite(log_params))):
+            raise FloatingPointError("the car-following fit diverged (non-finite parameters)")
+        follow = with_params(log_params)
+        law = np.asarray(deviation(follow, obs32, traffic, offsets), np.float64)
+        gain = _gain(dev, resid - law, mask)
+    return _speed_model(lib, resid - law - dev @ gain, label, mask, gain, follow)
 
 
 def _deviations(along, xp):
@@ -207,6 +429,18 @@ def track_windows(tracks, lengths, window: int, horizon: int):
     obs = tracks[:, k[:, None] + np.arange(window)]
     future = tracks[:, (k + window - 1)[:, None] + np.arange(1, horizon + 1)]
     return obs, future, k[None, :] < lengths[:, None]
+
+
+def track_traffic(control_period: float, scene, lengths, window: int) -> Traffic:
+    """The other vehicles at the newest point of every window of :func:`track_windows`: a
+    :class:`Traffic` with (N, K, V - 1) fields (NumPy), from ``scene`` (a
+    :class:`jaxrisk.world.demos.SceneTracks`, laid out like the tracks). Speeds along +x, the
+    simulated road's axis (the scene is in the world frame)."""
+    pos, lengths = np.asarray(scene.positions), np.asarray(lengths)
+    k = np.arange(int(lengths.max())) + window - 1
+    newest, prev = pos[:, k], pos[:, k - 1]                                # (N, K, V - 1, 2)
+    valid = np.broadcast_to(np.asarray(scene.valid)[:, None], newest.shape[:3])
+    return Traffic(position=newest, speed=(newest[..., 0] - prev[..., 0]) / control_period, valid=valid)
 
 
 PACE_STEP = 1.02

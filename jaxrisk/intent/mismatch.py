@@ -210,7 +210,7 @@ def add_physics_branch(br: Branches, fut: FutureTables, window, weight: float, d
     """The ``physics`` response: the last branch slot becomes the constant-velocity branch of
     mass ``weight``, the others are scaled by 1 - weight (module docstring). ``fut``: the
     tables ``br`` indexes (the most likely branch's motion gives the direction at low speed)."""
-    horizon = br.cruise.shape[0]
+    horizon = br.cruise.shape[-2]
     slots = jnp.arange(br.state.shape[0])
     last = slots == slots.size - 1
     # Selections and sums over the slots rather than slices: a slice of lax.top_k's output
@@ -219,7 +219,7 @@ def add_physics_branch(br: Branches, fut: FutureTables, window, weight: float, d
     best = jnp.sum(jnp.where(slots == 0, br.state, 0))
     # The most likely branch's last dense mean minus the current position, summed in the order
     # ``Branches.dense`` sums it, so the direction is bit for bit the dense prediction's.
-    direction = br.position + (state_rows(fut.disp, best)[-1] + br.cruise[-1]) - window[-1]
+    direction = br.position + (state_rows(fut.disp, best)[-1] + br.motion(best, fut)[-1]) - window[-1]
     mean, chol = physics_branch(window, horizon, dt, cov_floor, accel_std, lateral_std, direction)
     keep = 1.0 - weight
     dropped = jnp.sum(jnp.where(last, br.prob, 0.0))

@@ -93,12 +93,14 @@ def fixed_maneuver_posterior(log_post, mask, target):
 
 
 def perceive(model: IntentModel, settings: RecognizerSettings, log_prior, window,
-             fixed=False, target=None, hold=None) -> Perception:
+             fixed=False, target=None, hold=None, traffic=None) -> Perception:
     """Filter ``window`` (w, 2) from ``log_prior`` (M, L), score it for model mismatch, then
     predict. Where ``fixed`` (a bool, may be traced) the maneuver marginal is replaced by
     ``target`` (M,) before predicting (the Conservative / Risky baselines, the oracle);
     ``target=None``: never. ``hold`` () int32: the previous step's ``Perception.hold`` (None:
-    0). A flagged agent (a score above its threshold in ``model.mismatch``, or within the hold) gets
+    0). ``traffic``: the other vehicles (:class:`jaxrisk.intent.longitudinal.Traffic`; the
+    ``traffic`` along-road model reads them). A flagged agent (a score above its threshold in
+    ``model.mismatch``, or within the hold) gets
     ``settings.mismatch.response`` (:mod:`jaxrisk.intent.mismatch`); with the mismatch
     disabled or no calibration in ``model`` nothing is flagged and the prediction is the tubes'."""
     ms = settings.mismatch
@@ -122,7 +124,8 @@ def perceive(model: IntentModel, settings: RecognizerSettings, log_prior, window
         num_m = model.lib.num_maneuvers
         uniform = fixed_maneuver_posterior(used, model.lib.mask, jnp.full((num_m,), 1.0 / num_m))
         used = jnp.where(flagged, uniform, used)
-    pred = predict_branches(model, used, window, settings.horizon_periods, settings.epsilon, settings.max_branches)
+    pred = predict_branches(model, used, window, settings.horizon_periods, settings.epsilon, settings.max_branches,
+                            traffic)
     if respond and ms.response == MismatchResponse.PHYSICS:
         pred = mm.select(flagged, mm.add_physics_branch(pred, futures(model, settings), window, ms.physics_weight,
                                                         settings.dt, settings.cov_floor, ms.physics_accel_std_mps2,

@@ -196,7 +196,8 @@ class Branches:
       position:    (2,) float32, the agent's current position (newest window point).
       cruise:      (h, 2) float32, the along-road motion every branch adds: :func:`cruise_motion`
                    of the agent's window, or with ``model.speed`` its observed speed's
-                   (:func:`jaxrisk.intent.longitudinal.speed_motion`).
+                   (:func:`jaxrisk.intent.longitudinal.speed_motion`); with the ``traffic``
+                   model (M, h, 2), a row per maneuver (:meth:`motion`).
       scale:       () float32, multiplies every Cholesky factor (1; the ``widen`` response).
       extra:       () bool, slot S - 1 holds ``extra_mean``/``extra_chol`` instead of its state's
                    future (the ``physics`` response, :mod:`jaxrisk.intent.mismatch`).
@@ -214,10 +215,17 @@ class Branches:
     extra_mean: jax.Array
     extra_chol: jax.Array
 
+    def motion(self, state, fut: FutureTables) -> jax.Array:
+        """(..., h, 2) the along-road motion of branches at flat states ``state`` (any shape):
+        ``cruise``, or its row of each state's maneuver (the ``traffic`` model)."""
+        if self.cruise.ndim == 2:
+            return jnp.broadcast_to(self.cruise, jnp.shape(state) + self.cruise.shape)
+        return self.cruise[state // fut.disp.shape[1]]
+
     def dense(self, fut: FutureTables) -> Prediction:
         """The full prediction of this agent (one agent: vmap for batch axes)."""
         rows = lambda table: state_rows(table, self.state)
-        mean = self.position + (rows(fut.disp) + self.cruise)
+        mean = self.position + (rows(fut.disp) + self.motion(self.state, fut))
         chol = rows(fut.chol) * self.scale
         last = jnp.arange(self.state.shape[0]) == self.state.shape[0] - 1
         use = (last & self.extra)[:, None, None]
@@ -228,9 +236,10 @@ class Branches:
 
 
 def predict_branches(model: IntentModel, log_post, window, horizon: int = 24, eps: float = 1e-4,
-                     max_branches: int = 32) -> Branches:
+                     max_branches: int = 32, traffic=None) -> Branches:
     """The index form of :func:`predict` (same arguments; the covariance mode is the
-    :class:`FutureTables`' the branches are gathered from)."""
+    :class:`FutureTables`' the branches are gathered from). ``traffic``: the other vehicles
+    (:class:`jaxrisk.intent.longitudinal.Traffic`), read by the ``traffic`` model only (None: none)."""
     lib = model.lib
     window = jnp.asarray(window, lib.mean.dtype)
     if window.ndim != 2 or window.shape[-1] != 2:
@@ -238,7 +247,7 @@ def predict_branches(model: IntentModel, log_post, window, horizon: int = 24, ep
     idx, prob, valid, pruned_mass = select_branches(log_post, eps, max_branches)
     dtype = lib.mean.dtype
     along = (cruise_motion(lib, window, horizon) if model.speed is None
-             else longitudinal.speed_motion(lib, model.speed, window, horizon))
+             else longitudinal.speed_motion(lib, model.speed, window, horizon, traffic))
     if model.pace is not None:
         idx = longitudinal.pace_bins(model.pace, lib, window, idx) * lib.num_maneuvers * lib.max_length + idx
     return Branches(prob=prob, state=idx, valid=valid, pruned_mass=pruned_mass, position=window[-1],

@@ -82,7 +82,8 @@ calibration whatever their counts."""
 
 
 def _rollouts(cfg: ScenarioConfig, keys, maneuvers, index, steps: int):
-    """(history, positions, length) numpy arrays of :func:`_rollout_fn` for every key: key n
+    """(history, positions, length, scene history, scene positions, scene valid) numpy arrays of
+    :func:`_rollout_fn` for every key: key n
     drives maneuver ``maneuvers[n]`` from slot ``slots[index[n] % len(slots)]`` of that
     maneuver's slots (:func:`_demo_slots`), ``index[n]`` its number among the maneuver's
     demonstrations."""
@@ -94,16 +95,19 @@ def _rollouts(cfg: ScenarioConfig, keys, maneuvers, index, steps: int):
     args = (np.asarray(keys)[rows], np.asarray(maneuvers, np.int32)[rows], slot[rows])  # host-side: no per-size op
     fn = _cached_rollout_fn(cfg, steps)
     calls = [fn(*(a[i:i + batch] for a in args)) for i in range(0, len(rows), batch)]
-    return tuple(np.concatenate([np.asarray(c[j]) for c in calls])[:n] for j in range(3))
+    return tuple(np.concatenate([np.asarray(c[j]) for c in calls])[:n] for j in range(len(calls[0])))
 
 
 def _rollout_fn(sc: Scenario, steps: int):
     """Jitted: (keys (N,), maneuver (N,), slot (N,)) -> (history (N, W, 2): agent ``slot``'s
     observation window at t = 0, newest point its start; positions (N, steps, 2) from t = 0, not
-    truncated; length (N,): the points until its ``maneuver`` is complete). Key n draws the other
+    truncated; length (N,): the points until its ``maneuver`` is complete; the same of every
+    other vehicle, the ego first (the scene the agent drives in): scene history (N, V - 1, W, 2),
+    scene positions (N, steps, V - 1, 2), scene valid (N, V - 1) bool). Key n draws the other
     agents' maneuvers and the reset from ``split(keys[n])``. Maneuver and slot are traced, so
     every demonstration of a config is one compiled call."""
     n = sc.n_agents
+    vehicles = jnp.arange(sc.num_vehicles)
 
     def run(key, maneuver, slot):
         k_reset, k_man = jax.random.split(key)
@@ -112,14 +116,17 @@ def _rollout_fn(sc: Scenario, steps: int):
         # The ego keeps still (stop / keep lane) so it never shapes the agents' motion.
         ego_action = 0
 
+        # The other vehicles in index order, the agent's own slot left out.
+        others = vehicles[:-1] + (vehicles[:-1] >= 1 + slot)
+
         def body(st, _):
             st = sc.advance(st, ego_action)
-            return st, (sc.positions(st)[1 + slot], st.kin.s[1 + slot])
+            return st, (sc.positions(st), st.kin.s[1 + slot])
 
         state0 = state
-        final, (pos, s) = jax.lax.scan(body, state, None, length=steps - 1)
-        start = sc.positions(state0)[1 + slot]
-        pos = jnp.concatenate([start[None], pos])
+        final, (every, s) = jax.lax.scan(body, state, None, length=steps - 1)
+        every = jnp.concatenate([sc.positions(state0)[None], every])
+        pos = every[:, 1 + slot]
         s = jnp.concatenate([state0.kin.s[1 + slot][None], s])
         style = jax.tree.map(lambda x: x[1 + slot], state0.style)
         if sc.kind == "left_turn":
@@ -132,7 +139,8 @@ def _rollout_fn(sc: Scenario, steps: int):
             start = jnp.minimum(final.lc_start_s[1 + slot], style.latest_s)
             end = jnp.round((start + style.lc_duration_s + 1.0) / sc.dt).astype(jnp.int32)
         length = jnp.clip(end + 1, 2, sc.max_steps)
-        return state0.history[1 + slot], pos, length
+        return (state0.history[1 + slot], pos, length, state0.history[others], every[:, others],
+                state0.mask[others])
 
     return jax.jit(jax.vmap(run))
 
@@ -163,19 +171,33 @@ def generate_demonstrations(cfg: ScenarioConfig, seed: int, per_maneuver: int) -
     return demonstration_rollouts(cfg, seed, per_maneuver, 0)[0]
 
 
-def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, extra_steps: int):
+class SceneTracks(NamedTuple):
+    """The other vehicles beside each rollout of :func:`demonstration_rollouts` (host-side numpy).
+
+    positions: (N, W - 1 + T_max + extra_steps, V - 1, 2) float32, laid out like the rollouts'
+      tracks (the W - 1 history points, then the rollout), the ego first, then the other agents
+      in slot order; valid: (N, V - 1) bool, the vehicle is active in that trial."""
+
+    positions: np.ndarray
+    valid: np.ndarray
+
+
+def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, extra_steps: int,
+                           scene: bool = False):
     """The demonstrations of :func:`generate_demonstrations` and the same rollouts continued.
 
-    Returns (demos, tracks): tracks (N, W - 1 + T_max + extra_steps, 2) float32 are the W - 1
-    history points before t = 0 (the world's constant-velocity history), then each rollout not
-    truncated at its demonstration's end, ``extra_steps`` past the longest one.
+    Returns (demos, tracks), with ``scene`` (demos, tracks, SceneTracks): tracks
+    (N, W - 1 + T_max + extra_steps, 2) float32 are the W - 1 history points before t = 0 (the
+    world's constant-velocity history), then each rollout not truncated at its demonstration's
+    end, ``extra_steps`` past the longest one; the scene holds the other vehicles' tracks, step for
+    step (what a traffic-aware predictor sees).
     """
     sc = Scenario(cfg)
     m_count = len(cfg.agents.maneuvers)
     keys = np.concatenate([_keys(seed, m, per_maneuver) for m in range(m_count)])
     maneuver = np.repeat(np.arange(m_count, dtype=np.int32), per_maneuver)
     index = np.tile(np.arange(per_maneuver), m_count)
-    hist, pos, lengths = _rollouts(cfg, keys, maneuver, index, sc.max_steps)
+    hist, pos, lengths, scene_hist, scene_pos, scene_valid = _rollouts(cfg, keys, maneuver, index, sc.max_steps)
     pos, lengths = pos.astype(np.float32), lengths.astype(np.int32)
     t_max = int(lengths.max())
     valid = np.arange(pos.shape[1])[None, :] < lengths[:, None]
@@ -183,16 +205,21 @@ def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, ex
     demos = Demonstrations(positions=padded[:, :t_max], lengths=lengths, maneuver=maneuver,
                            seeds=seed * 1_000_000 + maneuver.astype(np.int64) * 100_000 + index,
                            maneuver_names=tuple(cfg.agents.maneuvers), control_period=cfg.world.control_period_s)
-    if extra_steps == 0:
+    if extra_steps == 0 and not scene:
         return demos, None
     steps = t_max + extra_steps
     if steps > sc.max_steps:
         # Continue past the world's time limit: roll out again, as long as any draw of this
         # config can need (a longer scan's first steps are the same numbers), so the length of
         # the compiled program does not depend on this draw's longest demonstration.
-        pos = np.asarray(_rollouts(cfg, keys, maneuver, index, sc.max_steps + extra_steps)[1], np.float32)
+        _, pos, _, _, scene_pos, _ = _rollouts(cfg, keys, maneuver, index, sc.max_steps + extra_steps)
+        pos = np.asarray(pos, np.float32)
     tracks = np.concatenate([np.asarray(hist, np.float32)[:, :-1], pos[:, :steps]], axis=1)
-    return demos, tracks
+    if not scene:
+        return demos, tracks
+    scene_tracks = np.concatenate([np.swapaxes(np.asarray(scene_hist, np.float32), 1, 2)[:, :-1],
+                                   np.asarray(scene_pos, np.float32)[:, :steps]], axis=1)
+    return demos, tracks, SceneTracks(positions=scene_tracks, valid=np.asarray(scene_valid, bool))
 
 
 def save_demonstrations(path: str | Path, demos: Demonstrations) -> None:
