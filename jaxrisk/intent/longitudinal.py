@@ -88,7 +88,7 @@ from .tubes import START_FRAME, TubeLibrary
 
 @struct.dataclass
 class SpeedModel:
-    """The ``observed_speed`` along-road model.
+    """The ``observed_speed``, ``fitted_linear`` and ``traffic`` along-road models.
 
     Fields:
       along_var: (M, h) float32, m^2: variance of the along-road position t = 1..h steps ahead
@@ -97,6 +97,7 @@ class SpeedModel:
       gain:      (w - 2, h) float32, the ``fitted_linear`` model's least-squares gain of the
                  window's deviations e_j (module docstring), or None: the newest speed alone
                  (``observed_speed``).
+      follow:    the ``traffic`` model's car-following law (:class:`CarFollowing`), or None.
     """
 
     along_var: jax.Array
