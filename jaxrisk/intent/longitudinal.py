@@ -361,7 +361,13 @@ def _speed_model(lib: TubeLibrary, resid, label, mask, gain, follow=None) -> Spe
 
 
 FOLLOW_FIT_STEPS = 200
-"""Adam steps per fit of the law (full batch: the training windows are a few tens of thousands)."""
+"""Adam steps per fit of the law."""
+FOLLOW_FIT_BATCH = 2048
+"""Training windows per Adam step (a fresh draw each step, from ``FOLLOW_FIT_KEY``; all of them when
+there are fewer): the law has four parameters, and a full batch of the lane change's 19,000 windows
+made the fit take about 100 s."""
+FOLLOW_FIT_KEY = 0
+"""Seed of the mini-batch draws (the same windows give the same fit)."""
 FOLLOW_FIT_RATE = 0.05
 """Adam's learning rate on the log parameters (5 % steps)."""
 FOLLOW_ALTERNATIONS = 2
@@ -373,13 +379,16 @@ def fit_traffic_model(lib: TubeLibrary, obs, future, label, traffic: Traffic, fo
     """The ``traffic`` model (module docstring) fitted on training windows: as
     :func:`fit_speed_model` with ``fit_gain``, and ``traffic`` (batched, (N, K) fields) the other
     vehicles at each window's newest point. The law starts at ``follow``'s parameters; each
-    round fits it with optax (Adam, full batch) on the residuals the gain leaves, each window
-    under its true maneuver's lanes, then refits the gain on the residuals the law leaves."""
+    round fits it with optax (Adam on mini-batches of ``FOLLOW_FIT_BATCH`` windows) on the
+    residuals the gain leaves, each window under its true maneuver's lanes, then refits the gain
+    on the residuals the law leaves."""
     resid, dev, mask, label = _residuals(lib, obs, future, label, future_mask)
-    h = resid.shape[1]
+    n, h = resid.shape
+    batch = min(FOLLOW_FIT_BATCH, n)
     obs32 = jnp.asarray(obs, jnp.float32)
+    traffic = jax.tree.map(jnp.asarray, traffic)
     offsets = follow.lane_offset[jnp.asarray(label)]
-    weight = jnp.asarray(mask, jnp.float32) / max(int(mask.sum()), 1)
+    weight = jnp.asarray(mask, jnp.float32)
     deviation = jax.jit(jax.vmap(lambda f, o, tr, off: follow_deviation(lib, f, o, tr, h, off),
                                  in_axes=(None, 0, 0, 0)))
 
@@ -389,19 +398,27 @@ def fit_traffic_model(lib: TubeLibrary, obs, future, label, traffic: Traffic, fo
     opt = optax.adam(FOLLOW_FIT_RATE)
 
     @jax.jit
-    def step(log_params, state, target):
-        loss = lambda p: jnp.sum(weight * (target - deviation(with_params(p), obs32, traffic, offsets)) ** 2)
+    def step(log_params, state, target, key):
+        rows = jax.random.choice(key, n, (batch,), replace=False)
+        pick = lambda x: x[rows]
+        w = pick(weight)
+
+        def loss(p):
+            law = deviation(with_params(p), pick(obs32), jax.tree.map(pick, traffic), pick(offsets))
+            return jnp.sum(w * (pick(target) - law) ** 2) / jnp.maximum(jnp.sum(w), 1.0)
+
         value, grad = jax.value_and_grad(loss)(log_params)
         updates, state = opt.update(grad, state)
         return optax.apply_updates(log_params, updates), state, value
 
     gain = _gain(dev, resid, mask)
-    for _ in range(FOLLOW_ALTERNATIONS):
+    key = jax.random.PRNGKey(FOLLOW_FIT_KEY)
+    for r in range(FOLLOW_ALTERNATIONS):
         log_params = jnp.log(jnp.stack([getattr(follow, k) for k in FOLLOW_PARAMS]))
         state = opt.init(log_params)
         target = jnp.asarray(resid - dev @ gain, jnp.float32)
-        for _ in range(FOLLOW_FIT_STEPS):
-            log_params, state, _ = step(log_params, state, target)
+        for i in range(FOLLOW_FIT_STEPS):
+            log_params, state, _ = step(log_params, state, target, jax.random.fold_in(key, r * FOLLOW_FIT_STEPS + i))
         if not bool(jnp.all(jnp.isfinite(log_params))):
             raise FloatingPointError("the car-following fit diverged (non-finite parameters)")
         follow = with_params(log_params)
