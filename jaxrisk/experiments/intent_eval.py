@@ -50,11 +50,10 @@ import numpy as np
 
 from ..config import ScenarioConfig
 from ..intent import filter as flt
+from ..intent import longitudinal
 from ..intent import predict as pr
 from ..intent import tubes
-from ..intent.from_config import fit_library, horizon_periods, speed_training_windows
-from ..intent import longitudinal
-from ..intent.from_config import fit_traffic
+from ..intent.from_config import fit_library, fit_traffic, horizon_periods, speed_training_windows
 from ..intent.longitudinal import fit_speed_model, pace_model
 from ..intent.metrics import pair_metrics
 from ..options import Longitudinal
@@ -82,11 +81,6 @@ def heldout_tracks(cfg: ScenarioConfig, seed: int, per_maneuver: int, extra_step
     """
     demos, tracks, *others = world_demos.demonstration_rollouts(cfg, seed, per_maneuver, extra_steps, scene=scene)
     return (tracks, demos.lengths, demos.maneuver, *others)
-
-
-def reads_traffic(model: flt.IntentModel) -> bool:
-    """The model's prediction reads the other vehicles (the ``traffic`` along-road model)."""
-    return model.speed is not None and model.speed.follow is not None
 
 
 @functools.partial(jax.jit, static_argnames=("num_steps", "scheme", "horizon", "max_branches",
@@ -167,7 +161,7 @@ def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, l
                      maneuver, cov_mode: str = "displacement", schemes=flt.SCHEMES, scene=None):
     """``scene``: the other vehicles' tracks (a SceneTracks), read by the ``traffic`` model only."""
     h, dt = horizon_periods(cfg), cfg.world.control_period_s
-    scene = scene if reads_traffic(model) else None
+    scene = scene if pr.reads_traffic(model) else None
     num_steps = int(lengths.max())
     out = {}
     for scheme in schemes:

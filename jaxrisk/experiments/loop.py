@@ -30,6 +30,7 @@ from ..config import ScenarioConfig
 from ..intent.filter import IntentModel, uniform_log_prior
 from ..intent.longitudinal import traffic_from_windows
 from ..intent.perception import RecognizerSettings, futures, perceive
+from ..intent.predict import reads_traffic
 from ..planner.vehicle import make_planning_tables, problem_args
 from ..planner.workers import worker_pool
 from ..risk.tables import estimator_nodes
@@ -149,7 +150,7 @@ def _compiled(cfg: ScenarioConfig, mesh=None) -> Kernels:
         b, n = hold.shape
         pairs = lambda x: x.reshape((b * n,) + x.shape[2:])
         args = (pairs(log_prior), pairs(states.history[:, 1:]), pairs(hold), pairs(targets))
-        if model.speed is None or model.speed.follow is None:
+        if not reads_traffic(model):
             agent = lambda p, w, k, tg: perceive(model, settings, p, w, fixed, tg, k)
         else:
             # The traffic model sees every other vehicle, the ego included, from its window.

@@ -235,6 +235,11 @@ class Branches:
                           valid=self.valid, pruned_mass=self.pruned_mass)
 
 
+def reads_traffic(model: IntentModel) -> bool:
+    """The model's prediction reads the other vehicles (the ``traffic`` along-road model)."""
+    return model.speed is not None and model.speed.follow is not None
+
+
 def predict_branches(model: IntentModel, log_post, window, horizon: int = 24, eps: float = 1e-4,
                      max_branches: int = 32, traffic=None) -> Branches:
     """The index form of :func:`predict` (same arguments; the covariance mode is the
