@@ -14,8 +14,8 @@ from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
 from ..options import Longitudinal, TrackFrame
 from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, library_intent_model
-from .longitudinal import (SpeedModel, car_following, fit_speed_model, fit_traffic_model, pace_model, track_traffic,
-                           track_windows)
+from .longitudinal import (SpeedModel, car_following, fit_speed_model, fit_traffic_model, pace_model,
+                           track_scene_windows, track_windows, traffic_from_windows)
 from .mismatch import (MismatchCalibration, conformal_threshold, kinematic_features, support_score, track_scores,
                        track_windows_apply)
 from .perception import horizon_periods
@@ -152,20 +152,22 @@ def fit_traffic(cfg: ScenarioConfig, lib: TubeLibrary, seed: int | None = None) 
     """The ``traffic`` model fitted on the demonstration drivers and the vehicles around them
     (``seed`` as :func:`speed_training_windows`): the law's lanes from the config's lane width, its
     bumper gaps from the vehicle length, its braking limited as the world's."""
-    if not cfg.simulated or cfg.kind != "lane_change":
+    if cfg.kind != "lane_change":
         raise ValueError(f"{cfg.name}: intent.longitudinal = 'traffic' needs the vehicles around each driver, "
                          "which only the lane-change world records (recorded tracks: not yet)")
     w = cfg.world
     follow = car_following(lib, w.lane_width_m, w.vehicle_length_m, w.max_decel_mps2, substeps=w.substeps)
-    obs, future, label, traffic = speed_training_windows(cfg, seed, scene=True)
+    obs, future, label, others, valid = speed_training_windows(cfg, seed, scene=True)
+    traffic = jax.vmap(lambda ws, ok: traffic_from_windows(lib, ws, ok))(others, valid)
     return fit_traffic_model(lib, obs, future, label, traffic, follow)
 
 
 def speed_training_windows(cfg: ScenarioConfig, seed: int | None = None, scene: bool = False):
     """(obs (N, w, 2), future (N, h, 2), label (N,)): every window of the demonstration drivers
     (``seed``, default ``experiment.demo_seed``: the tubes' own), each continued h steps; with
-    ``scene`` also the other vehicles at each window's newest point (a batched
-    :class:`jaxrisk.intent.longitudinal.Traffic`, (N, V - 1) fields)."""
+    ``scene`` also the other vehicles' last two points at each window's newest point and whether
+    they are active (others (N, V - 1, 2, 2), valid (N, V - 1);
+    :func:`jaxrisk.intent.longitudinal.track_scene_windows`)."""
     e, h = cfg.experiment, horizon_periods(cfg)
     demos, tracks, *others = demonstration_rollouts(cfg, e.demo_seed if seed is None else seed,
                                                     e.demos_per_maneuver, h, scene=scene)
@@ -174,8 +176,8 @@ def speed_training_windows(cfg: ScenarioConfig, seed: int | None = None, scene: 
     out = obs[pair], future[pair], label[pair]
     if not scene:
         return out
-    traffic = track_traffic(cfg.world.control_period_s, others[0], demos.lengths, cfg.intent.window)
-    return (*out, jax.tree.map(lambda x: x[pair], traffic))
+    windows, valid = track_scene_windows(others[0], demos.lengths, cfg.intent.window)
+    return (*out, windows[pair], valid[pair])
 
 
 def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:

@@ -449,16 +449,15 @@ def track_windows(tracks, lengths, window: int, horizon: int):
     return obs, future, k[None, :] < lengths[:, None]
 
 
-def track_traffic(control_period: float, scene, lengths, window: int) -> Traffic:
-    """The other vehicles at the newest point of every window of :func:`track_windows`: a
-    :class:`Traffic` with (N, K, V - 1) fields (NumPy), from ``scene`` (a
-    :class:`jaxrisk.world.demos.SceneTracks`, laid out like the tracks). Speeds along +x, the
-    simulated road's axis (the scene is in the world frame)."""
+def track_scene_windows(scene, lengths, window: int):
+    """(windows (N, K, V - 1, 2, 2), valid (N, K, V - 1)) NumPy: the other vehicles' last two
+    points at the newest point of every window of :func:`track_windows`, from ``scene`` (a
+    :class:`jaxrisk.world.demos.SceneTracks`, laid out like the tracks); each (2, 2) is what
+    :func:`traffic_from_windows` reads."""
     pos, lengths = np.asarray(scene.positions), np.asarray(lengths)
     k = np.arange(int(lengths.max())) + window - 1
-    newest, prev = pos[:, k], pos[:, k - 1]                                # (N, K, V - 1, 2)
-    valid = np.broadcast_to(np.asarray(scene.valid)[:, None], newest.shape[:3])
-    return Traffic(position=newest, speed=(newest[..., 0] - prev[..., 0]) / control_period, valid=valid)
+    windows = np.stack([pos[:, k - 1], pos[:, k]], axis=-2)                # (N, K, V - 1, 2, 2)
+    return windows, np.broadcast_to(np.asarray(scene.valid)[:, None], windows.shape[:3])
 
 
 PACE_STEP = 1.02
