@@ -253,8 +253,9 @@ def _cmd_refine(args) -> int:
     import numpy as np
 
     from .experiments.refine_report import config_demos, run_refine_report
-    from .intent.from_config import (fit_library, horizon_periods, load_checked_library,
-                                     read_config_tracks, split_track_set)
+    from .intent.from_config import (fit_library, fit_speed_windows, horizon_periods, load_checked_library,
+                                     read_config_tracks, rollout_windows, split_track_set)
+    from .options import Longitudinal
     from .intent.refine import refine
     from .intent.tubes import save_library
     from .intent.windows import TrackSplit, make_windows, split_groups, split_tracks
@@ -289,15 +290,25 @@ def _cmd_refine(args) -> int:
     else:
         lib, what = fit_library(cfg, demos, source=source), f"fitted on {source}"
     w, h = i.window, horizon_periods(cfg)
-    train = make_windows(demos.subset(train_idx), w, h, args.stride)
-    val = make_windows(demos.subset(val_idx), w, h, args.stride)
+    speed = None
+    if Longitudinal(i.longitudinal).speed_model and cfg.simulated and not args.demos:
+        # The generated demonstrations' drivers continued past their ends (and, for the traffic
+        # model, the vehicles around them): the windows the along-road model is fitted on.
+        every = rollout_windows(cfg, e.demo_seed, e.demos_per_maneuver, args.stride,
+                                i.longitudinal == Longitudinal.TRAFFIC, lib)
+        train, val = (every.take(np.flatnonzero(np.isin(every.demo, idx))) for idx in (train_idx, val_idx))
+    else:
+        train = make_windows(demos.subset(train_idx), w, h, args.stride)
+        val = make_windows(demos.subset(val_idx), w, h, args.stride)
     try:
+        if Longitudinal(i.longitudinal).speed_model:
+            speed = fit_speed_windows(cfg, lib, train)
         refined, report = refine(
             lib, train, val, steps=args.steps, lr=args.lr, seed=args.seed, patience=args.patience,
             successors=list(i.successors),
             init_switch_prob=i.switch_prob if lib.switch_prob is None else lib.switch_prob,
             scheme=i.scheme, batch_size=args.batch_size, eval_every=args.eval_every,
-            class_weight=args.class_weight)
+            class_weight=args.class_weight, speed=speed)
     except ValueError as err:
         raise ValueError(f"refining the library {what}: {err}") from None
     refined = refined.replace(source=f"{lib.source}; refined on {source}")
@@ -319,6 +330,10 @@ def _cmd_refine(args) -> int:
           f"{report.best_step}); validation accuracy {acc[0]:.3f} -> {acc[1]:.3f}, balanced accuracy "
           f"{bal[0]:.3f} -> {bal[1]:.3f}\n"
           f"  {report.stop_text()}; {report.steps_per_s:.1f} steps/s, {report.windows_per_s:.0f} windows/s")
+    if report.along:
+        a, b = report.along["fitted"], report.along["refined"]
+        law = "".join(f", {k} {a['follow'][k]:.3g} -> {b['follow'][k]:.3g}" for k in a.get("follow", {}))
+        print(f"  along-road model {a['kind']!r} refined with the tubes (carried by the library){law}")
     return 0
 
 

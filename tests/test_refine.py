@@ -214,7 +214,7 @@ def test_gradient_matches_finite_differences(lib, windows, scheme):
             lambda p: rf.objective(p, lib64, successor, batch, scheme=scheme)[0]))
         f = lambda p: value_and_grad(p)[0]          # one compilation serves both
         grads = value_and_grad(params)[1]
-        fields = tuple(f.name for f in dataclasses.fields(rf.TubeParams))
+        fields = tuple(f.name for f in dataclasses.fields(rf.TubeParams) if f.name != "along")
         if scheme == "window":
             assert float(grads.switch_logit) == 0.0      # documented: no effect there
             fields = tuple(k for k in fields if k != "switch_logit")

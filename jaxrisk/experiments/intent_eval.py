@@ -53,7 +53,7 @@ from ..intent import filter as flt
 from ..intent import longitudinal
 from ..intent import predict as pr
 from ..intent import tubes
-from ..intent.from_config import fit_library, fit_traffic, horizon_periods, speed_training_windows
+from ..intent.from_config import carried_speed, fit_library, fit_traffic, horizon_periods, speed_training_windows
 from ..intent.longitudinal import fit_speed_model, pace_model
 from ..intent.metrics import pair_metrics
 from ..options import Longitudinal
@@ -231,6 +231,10 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
         along["fitted_linear"] = (fit_speed_model(lib, *train, fit_gain=True), None)
         if cfg.kind == "lane_change":
             along["traffic"] = (fit_traffic(cfg, lib), None)
+    # A refined library's along-road model (jaxrisk refine) is the configured one's.
+    carried = carried_speed(cfg, lib) if speed_fit else None
+    if carried is not None:
+        along[str(i.longitudinal)] = (carried, None)
     if start_frame:
         along["observed_pace"] = (None, pace_model(lib, i.window))
     model = flt.library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
@@ -286,6 +290,7 @@ def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolat
             "successors": [lib.names[s] if s >= 0 else "hold"
                            for s in np.asarray(model.trans.successor).tolist()],
             "short_rule": short_rule, "likelihood_cov": cov_source, "longitudinal": str(i.longitudinal),
+            "longitudinal_refined": carried is not None,
             "prediction_cov": "displacement", "seed": seed,
             "paper_pool_per_maneuver": POOL_PER_MANEUVER, "paper_steps": PAPER_STEPS,
             "paper_end_samples": END_SAMPLES, "k_samples": K_SAMPLES,

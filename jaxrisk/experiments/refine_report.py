@@ -12,10 +12,11 @@ import numpy as np
 
 from ..config import load_config
 from ..intent.filter import WINDOW_SCHEMES, make_intent_model
-from ..intent.from_config import fit_library, horizon_periods
+from ..intent.from_config import fit_library, fit_speed_windows, horizon_periods, rollout_windows
 from ..intent.metrics import check_finite_outcomes, summarize_outcomes, window_outcomes
 from ..intent.refine import refine, refined_model
 from ..intent.windows import make_windows, split_groups
+from ..options import Longitudinal
 from ..world.demos import generate_demonstrations, load_demonstrations
 from . import real_eval as real
 from .figures import plot_report
@@ -60,7 +61,13 @@ def config_demos(cfg, seed: int, per_maneuver: int, cache_dir: Path | None):
 
 def synthetic_refinement(cfg, demos, heldout, settings: RefineSettings = FULL) -> dict:
     """Fit on ``demos`` (the config's ``demo_seed`` draws), refine on a split of them (by
-    demonstration), evaluate before/after on windows of ``heldout`` (``heldout_seed``)."""
+    demonstration), evaluate before/after on windows of ``heldout`` (``heldout_seed``).
+
+    A config whose ``intent.longitudinal`` is a speed model (the lane change's) refines it with the
+    tubes: its windows are the demonstration drivers continued past their demonstrations (with
+    the vehicles around them for ``traffic``; :func:`jaxrisk.intent.from_config.rollout_windows`,
+    the same seeds and counts), the model is fitted on the training split, and "before" is the
+    fitted tubes with that fit."""
     i = cfg.intent
     if i.scheme not in WINDOW_SCHEMES:
         raise ValueError(f"{cfg.name}: refinement supports schemes {WINDOW_SCHEMES}, the config uses "
@@ -70,18 +77,29 @@ def synthetic_refinement(cfg, demos, heldout, settings: RefineSettings = FULL) -
     successors = list(i.successors)
     train_idx, val_idx = split_groups(np.arange(len(demos.lengths)), settings.val_fraction,
                                       settings.seed)
-    train = make_windows(demos.subset(train_idx), w, h, settings.stride)
-    val = make_windows(demos.subset(val_idx), w, h, settings.stride)
-    test = make_windows(heldout, w, h, settings.stride)
+    speed = None
+    if Longitudinal(i.longitudinal).speed_model:
+        scene = i.longitudinal == Longitudinal.TRAFFIC
+        per = len(demos.lengths) // len(lib.names)
+        every = rollout_windows(cfg, cfg.experiment.demo_seed, per, settings.stride, scene, lib)
+        train, val = (every.take(np.flatnonzero(np.isin(every.demo, idx))) for idx in (train_idx, val_idx))
+        test = rollout_windows(cfg, cfg.experiment.heldout_seed, len(heldout.lengths) // len(lib.names),
+                               settings.stride, scene, lib)
+        speed = fit_speed_windows(cfg, lib, train)
+    else:
+        train = make_windows(demos.subset(train_idx), w, h, settings.stride)
+        val = make_windows(demos.subset(val_idx), w, h, settings.stride)
+        test = make_windows(heldout, w, h, settings.stride)
     refined, report = refine(
         lib, train, val, steps=settings.steps, lr=settings.lr, seed=settings.seed,
         patience=settings.patience, successors=successors, init_switch_prob=i.switch_prob,
-        scheme=i.scheme, batch_size=settings.batch_size, eval_every=settings.eval_every)
+        scheme=i.scheme, batch_size=settings.batch_size, eval_every=settings.eval_every, speed=speed)
     models = {"before": make_intent_model(lib, w, successors=successors,
-                                          switch_prob=i.switch_prob),
+                                          switch_prob=i.switch_prob).replace(speed=speed),
               "after": refined_model(refined, report, w, successors)}
     result = {"scenario": cfg.name, "maneuvers": list(lib.names), "window": w, "horizon_steps": h,
               "control_period_s": cfg.world.control_period_s,
+              "longitudinal": "tube" if speed is None else str(i.longitudinal),
               "windows": {"train": len(train.label), "val": len(val.label),
                           "test": len(test.label)},
               "refine": report.summary()}

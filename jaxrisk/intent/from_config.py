@@ -14,13 +14,13 @@ from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
 from ..options import Longitudinal, TrackFrame
 from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, library_intent_model
-from .longitudinal import (SpeedModel, car_following, fit_speed_model, fit_traffic_model, pace_model,
+from .longitudinal import (SpeedModel, car_following, fit_speed_model, fit_traffic_model, pace_model, speed_kind,
                            track_scene_windows, track_windows, traffic_from_windows)
 from .mismatch import (MismatchCalibration, conformal_threshold, kinematic_features, support_score, track_scores,
                        track_windows_apply)
 from .perception import horizon_periods
 from .tubes import START_FRAME, TubeLibrary, build_library_from, load_library, travel_axis_of
-from .windows import TrackSplit, split_tracks
+from .windows import TrackSplit, Windows, split_tracks
 
 __all__ = ["calibrate_mismatch", "check_library_frame", "check_tracks_frame", "default_frame", "demos_from_tracks",
            "fit_library", "fit_speed", "horizon_periods", "intent_model", "library_for",
@@ -129,6 +129,8 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
     if (cfg.mismatch.enabled and cfg.simulated) if calibrate is None else calibrate:
         model = model.replace(mismatch=calibrate_mismatch(cfg, model))
     if Longitudinal(i.longitudinal).speed_model:
+        if speed is None:
+            speed = carried_speed(cfg, lib)
         if speed is None and not cfg.simulated:
             raise ValueError(f"{cfg.name}: intent.longitudinal = {str(i.longitudinal)!r} on recorded tracks needs "
                              "it fitted on training tracks (jaxrisk evaluate --train-tracks/--split)")
@@ -138,46 +140,99 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
     return model
 
 
+def carried_speed(cfg: ScenarioConfig, lib: TubeLibrary) -> SpeedModel | None:
+    """The along-road model a refined library carries (``lib.along``) when it is the config's
+    ``intent.longitudinal`` at its window and horizon; None otherwise (with a warning where the
+    library carries another one: the config's is then fitted)."""
+    speed = lib.along
+    if speed is None:
+        return None
+    want, h = str(cfg.intent.longitudinal), horizon_periods(cfg)
+    gain_shape = (max(cfg.intent.window - 2, 0), h)
+    if (speed_kind(speed) != want or speed.along_var.shape[1] != h
+            or (speed.gain is not None and speed.gain.shape != gain_shape)):
+        warnings.warn(f"{cfg.name}: the library carries a refined {speed_kind(speed)!r} along-road model for a "
+                      f"{speed.along_var.shape[1]}-step horizon; the config asks for {want!r} over {h} steps "
+                      "with its window, which is fitted instead", stacklevel=3)
+        return None
+    return speed
+
+
 def fit_speed(cfg: ScenarioConfig, lib: TubeLibrary) -> SpeedModel:
     """The config's speed model (:mod:`jaxrisk.intent.longitudinal`) fitted on the demonstration
-    drivers: with ``intent.longitudinal = "fitted_linear"`` its linear gain and spread, with
-    ``"traffic"`` also its car-following law (:func:`fit_traffic`), else its spread alone."""
+    drivers' windows (:func:`fit_speed_windows`)."""
+    e = cfg.experiment
+    traffic = cfg.intent.longitudinal == Longitudinal.TRAFFIC
+    return fit_speed_windows(cfg, lib, rollout_windows(cfg, e.demo_seed, e.demos_per_maneuver, scene=traffic,
+                                                       lib=lib))
+
+
+def fit_speed_windows(cfg: ScenarioConfig, lib: TubeLibrary, windows: Windows) -> SpeedModel:
+    """The config's speed model fitted on ``windows``: with ``intent.longitudinal =
+    "fitted_linear"`` its linear gain and spread, with ``"traffic"`` also its car-following law
+    (:func:`fit_traffic_windows`; the windows need their ``traffic``), else its spread alone."""
+    w = windows
     if cfg.intent.longitudinal == Longitudinal.TRAFFIC:
-        return fit_traffic(cfg, lib)
-    return fit_speed_model(lib, *speed_training_windows(cfg),
+        if w.traffic is None:
+            raise ValueError(f"{cfg.name}: intent.longitudinal = 'traffic' needs the other vehicles of every "
+                             "training window")
+        return fit_traffic_windows(cfg, lib, w.obs, w.future, w.label, w.traffic, w.future_mask)
+    return fit_speed_model(lib, w.obs, w.future, w.label, w.future_mask,
                            fit_gain=cfg.intent.longitudinal == Longitudinal.FITTED_LINEAR)
 
 
 def fit_traffic(cfg: ScenarioConfig, lib: TubeLibrary, seed: int | None = None) -> SpeedModel:
     """The ``traffic`` model fitted on the demonstration drivers and the vehicles around them
-    (``seed`` as :func:`speed_training_windows`): the law's lanes from the config's lane width, its
-    bumper gaps from the vehicle length, its braking limited as the world's."""
+    (``seed`` as :func:`speed_training_windows`; :func:`fit_traffic_windows`)."""
+    obs, future, label, traffic = speed_training_windows(cfg, seed, scene=True, lib=lib)
+    return fit_traffic_windows(cfg, lib, obs, future, label, traffic)
+
+
+def fit_traffic_windows(cfg: ScenarioConfig, lib: TubeLibrary, obs, future, label, traffic,
+                        future_mask=None) -> SpeedModel:
+    """The ``traffic`` model fitted on these windows (:func:`fit_traffic_model`): the law's lanes
+    from the config's lane width, its bumper gaps from the vehicle length, its braking limited as
+    the world's."""
     if cfg.kind != "lane_change":
         raise ValueError(f"{cfg.name}: intent.longitudinal = 'traffic' needs the vehicles around each driver, "
                          "which only the lane-change world records (recorded tracks: not yet)")
     w = cfg.world
     follow = car_following(lib, w.lane_width_m, w.vehicle_length_m, w.max_decel_mps2, substeps=w.substeps)
-    obs, future, label, others, valid = speed_training_windows(cfg, seed, scene=True)
-    traffic = jax.vmap(lambda ws, ok: traffic_from_windows(lib, ws, ok))(others, valid)
-    return fit_traffic_model(lib, obs, future, label, traffic, follow)
+    return fit_traffic_model(lib, obs, future, label, traffic, follow, future_mask)
 
 
-def speed_training_windows(cfg: ScenarioConfig, seed: int | None = None, scene: bool = False):
+def speed_training_windows(cfg: ScenarioConfig, seed: int | None = None, scene: bool = False, lib=None):
     """(obs (N, w, 2), future (N, h, 2), label (N,)): every window of the demonstration drivers
     (``seed``, default ``experiment.demo_seed``: the tubes' own), each continued h steps; with
-    ``scene`` also the other vehicles' last two points at each window's newest point and whether
-    they are active (others (N, V - 1, 2, 2), valid (N, V - 1);
-    :func:`jaxrisk.intent.longitudinal.track_scene_windows`)."""
-    e, h = cfg.experiment, horizon_periods(cfg)
-    demos, tracks, *others = demonstration_rollouts(cfg, e.demo_seed if seed is None else seed,
-                                                    e.demos_per_maneuver, h, scene=scene)
-    obs, future, pair = track_windows(tracks, demos.lengths, cfg.intent.window, h)
-    label = np.broadcast_to(demos.maneuver[:, None], pair.shape)
-    out = obs[pair], future[pair], label[pair]
-    if not scene:
-        return out
-    windows, valid = track_scene_windows(others[0], demos.lengths, cfg.intent.window)
-    return (*out, windows[pair], valid[pair])
+    ``scene`` also the other vehicles at each window's newest point (a batched
+    :class:`jaxrisk.intent.longitudinal.Traffic`, (N, V - 1) fields; ``lib`` gives its road axis)."""
+    e = cfg.experiment
+    w = rollout_windows(cfg, e.demo_seed if seed is None else seed, e.demos_per_maneuver, scene=scene, lib=lib)
+    return (w.obs, w.future, w.label) + ((w.traffic,) if scene else ())
+
+
+def rollout_windows(cfg: ScenarioConfig, seed: int, per_maneuver: int, stride: int = 1, scene: bool = False,
+                    lib=None) -> Windows:
+    """Every ``stride``-th window of ``per_maneuver`` demonstration drivers per maneuver of the
+    simulated world (``seed``), each continued h steps past the demonstration (so every future is
+    observed), as the held-out protocol scores them; with ``scene`` (needs ``lib``, for its road
+    axis) ``Windows.traffic`` holds the other vehicles at each window's newest point
+    (:func:`jaxrisk.intent.longitudinal.track_scene_windows`)."""
+    h, window = horizon_periods(cfg), cfg.intent.window
+    demos, tracks, *others = demonstration_rollouts(cfg, seed, per_maneuver, h, scene=scene)
+    obs, future, pair = track_windows(tracks, demos.lengths, window, h)
+    pair = pair & (np.arange(pair.shape[1]) % stride == 0)[None, :]
+    demo, end = np.nonzero(pair)
+    traffic = None
+    if scene:
+        if lib is None:
+            raise ValueError("rollout_windows(scene=True) needs the library (its road axis)")
+        others, valid = track_scene_windows(others[0], demos.lengths, window)
+        traffic = jax.tree.map(np.asarray, jax.vmap(lambda ws, ok: traffic_from_windows(lib, ws, ok))(
+            others[pair], valid[pair]))
+    return Windows(obs=obs[pair], label=np.asarray(demos.maneuver)[demo].astype(np.int32), future=future[pair],
+                   future_mask=np.ones(future[pair].shape[:2], bool), demo=demo.astype(np.int32),
+                   end=end.astype(np.int32), traffic=traffic)
 
 
 def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:

@@ -179,6 +179,46 @@ def car_following(lib: TubeLibrary, lane_width: float, vehicle_length: float, ma
                         vehicle_length=float(vehicle_length), max_decel=float(max_decel), substeps=int(substeps))
 
 
+def speed_kind(speed: SpeedModel) -> str:
+    """The ``intent.longitudinal`` value a speed model implements."""
+    return "traffic" if speed.follow is not None else "fitted_linear" if speed.gain is not None else "observed_speed"
+
+
+_FOLLOW_STATIC = ("half_width", "vehicle_length", "max_decel", "substeps", "move_gate")
+
+
+def speed_arrays(speed: SpeedModel) -> dict:
+    """``speed`` as NumPy arrays under ``along_*`` keys (how a refined library carries it,
+    :func:`jaxrisk.intent.tubes.save_library`); :func:`speed_from_arrays` reads them back."""
+    out = {"along_kind": np.array(speed_kind(speed)), "along_var": np.asarray(speed.along_var, np.float32),
+           "along_windows": np.asarray(speed.windows, np.int32)}
+    if speed.gain is not None:
+        out["along_gain"] = np.asarray(speed.gain, np.float32)
+    if speed.follow is not None:
+        f = speed.follow
+        out["along_follow"] = np.array([float(getattr(f, k)) for k in FOLLOW_PARAMS], np.float32)
+        out["along_lane_offset"] = np.asarray(f.lane_offset, np.float32)
+        out["along_follow_static"] = np.array([float(getattr(f, k)) for k in _FOLLOW_STATIC], np.float64)
+    return out
+
+
+def speed_from_arrays(data) -> SpeedModel:
+    """The :class:`SpeedModel` of :func:`speed_arrays`' keys in ``data`` (a mapping)."""
+    f32 = lambda k: jnp.asarray(data[k], jnp.float32)
+    follow = None
+    if "along_follow" in data:
+        params = dict(zip(FOLLOW_PARAMS, f32("along_follow")))
+        static = dict(zip(_FOLLOW_STATIC, (float(x) for x in data["along_follow_static"])))
+        static["substeps"] = int(static["substeps"])
+        follow = CarFollowing(lane_offset=f32("along_lane_offset"), **params, **static)
+    speed = SpeedModel(along_var=f32("along_var"), windows=jnp.asarray(data["along_windows"], jnp.int32),
+                       gain=f32("along_gain") if "along_gain" in data else None, follow=follow)
+    if str(data.get("along_kind", speed_kind(speed))) != speed_kind(speed):
+        raise ValueError(f"along_kind {str(data['along_kind'])!r} does not match the stored arrays "
+                         f"({speed_kind(speed)!r})")
+    return speed
+
+
 def follow_deviation(lib: TubeLibrary, follow: CarFollowing, window, traffic: Traffic, horizon: int,
                      lane_offset=None) -> jax.Array:
     """(M, h) (or (h,) for one ``lane_offset`` ()) the law's along-road position t = 1..h steps
@@ -267,7 +307,7 @@ def speed_motion(lib: TubeLibrary, speed: SpeedModel, window, horizon: int, traf
     motion = along_motion(lib, observed_speed(lib, window), horizon)
     if speed.gain is None:
         return motion
-    _check_gain(speed, window.shape[0], horizon)
+    check_gain(speed, window.shape[0], horizon)
     u, _ = _axes(lib, window.dtype)
     motion = motion + (speed_deviations(lib, window) @ speed.gain)[:, None] * u
     if speed.follow is None:
@@ -278,7 +318,7 @@ def speed_motion(lib: TubeLibrary, speed: SpeedModel, window, horizon: int, traf
     return motion + follow_deviation(lib, speed.follow, window, traffic, horizon)[..., None] * u
 
 
-def _check_gain(speed: SpeedModel, window: int, horizon: int) -> None:
+def check_gain(speed: SpeedModel, window: int, horizon: int) -> None:
     if speed.gain.shape != (max(window - 2, 0), horizon):
         raise ValueError(f"SpeedModel.gain has shape {speed.gain.shape}, the prediction needs "
                          f"({max(window - 2, 0)}, {horizon}) for {window}-point windows: refit it")

@@ -82,17 +82,17 @@ _future_tables = jax.jit(pr.future_tables, static_argnums=(1, 2))
 
 
 @functools.partial(jax.jit, static_argnames=("horizon", "scheme", "max_branches"))
-def _outcomes(model: IntentModel, fut: pr.FutureTables, obs, future, horizon: int, scheme: str, eps: float,
-              max_branches: int) -> Outcomes:
+def _outcomes(model: IntentModel, fut: pr.FutureTables, obs, future, traffic, horizon: int, scheme: str,
+              eps: float, max_branches: int) -> Outcomes:
     key = jax.random.PRNGKey(0)  # _pair_metrics also draws samples; they are not used here
 
-    def one(o, f):
+    def one(o, f, tr):
         log_post = window_posterior(model, o, scheme)
-        pred = pr.predict_branches(model, log_post, o, horizon, eps, max_branches).dense(fut)
+        pred = pr.predict_branches(model, log_post, o, horizon, eps, max_branches, tr).dense(fut)
         err_mean, _, nll, err_cv, _ = pair_metrics(pred, o, f, key, 1)
         return Outcomes(log_probs=logsumexp(log_post, axis=-1), err_mean=err_mean, nll=nll, err_cv=err_cv)
 
-    return jax.vmap(one)(obs, future)
+    return jax.vmap(one)(obs, future, traffic)
 
 
 def window_outcomes(model: IntentModel, windows: Windows, *, scheme: str = "window",
@@ -103,16 +103,20 @@ def window_outcomes(model: IntentModel, windows: Windows, *, scheme: str = "wind
     The future tables are rolled out once, and the windows go through one compiled call per
     ``EVAL_CHUNK`` (the last chunk padded) from a host loop. Inside one ``lax.map`` this
     evaluation hung now and then in ``jaxrisk reproduce`` (every XLA thread waiting on a futex,
-    no CPU used; about one run in two of the refinement stage, not diagnosed further)."""
+    no CPU used; about one run in two of the refinement stage, not diagnosed further). A model
+    that reads the traffic (:func:`jaxrisk.intent.predict.reads_traffic`) reads
+    ``windows.traffic`` (None: no other vehicle)."""
     dtype = model.lib.mean.dtype
     fut = _future_tables(model, windows.horizon, cov_mode)
     obs, future = np.asarray(windows.obs, dtype), np.asarray(windows.future, dtype)
+    traffic = windows.traffic if pr.reads_traffic(model) else None
     n = len(obs)
     parts = []
     for start in range(0, n, EVAL_CHUNK):
         idx = np.minimum(np.arange(start, start + EVAL_CHUNK), n - 1)
-        out = _outcomes(model, fut, jnp.asarray(obs[idx]), jnp.asarray(future[idx]), windows.horizon, scheme, eps,
-                        max_branches)
+        rows = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[idx]), traffic)
+        out = _outcomes(model, fut, jnp.asarray(obs[idx]), jnp.asarray(future[idx]), rows, windows.horizon, scheme,
+                        eps, max_branches)
         parts.append(jax.tree.map(lambda x: np.asarray(x)[:min(EVAL_CHUNK, n - start)], out))
     return jax.tree.map(lambda *p: jnp.asarray(np.concatenate(p)), *parts)
 

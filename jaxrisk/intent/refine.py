@@ -62,6 +62,7 @@ import optax
 from flax import struct
 from jax.scipy.special import logsumexp
 
+from . import longitudinal as lg
 from . import predict as pr
 from .filter import (WINDOW_SCHEMES, IntentModel, Transitions, make_intent_model, temper_model,
                      window_posterior)
@@ -93,6 +94,8 @@ class TubeParams:
       disp_off:      (M, L, L) float32.
       log_temperature: () float32, log T of the likelihood temperature.
       switch_logit:  () float32, logit of the per-step switch probability.
+      along:         :class:`AlongParams` of the along-road model refined with the tubes, or
+                     None (the tubes' own along-road motion).
     """
 
     mean: jax.Array
@@ -102,6 +105,38 @@ class TubeParams:
     disp_off: jax.Array
     log_temperature: jax.Array
     switch_logit: jax.Array
+    along: AlongParams | None = None
+
+
+@struct.dataclass
+class AlongParams:
+    """Free parameters of an along-road model (:class:`jaxrisk.intent.longitudinal.SpeedModel`).
+
+    Fields:
+      log_var:    (M, h) float32, log(along_var - cov_floor): the spread stays above the floor.
+      gain:       (w - 2, h) float32, the ``fitted_linear`` gain, or None (``observed_speed``).
+      log_follow: (4,) float32, log of the car-following law's (A, b, T, s0), or None (no law).
+    """
+
+    log_var: jax.Array
+    gain: jax.Array | None = None
+    log_follow: jax.Array | None = None
+
+
+def along_params(speed: lg.SpeedModel, floor: float) -> AlongParams:
+    """Parameters reproducing ``speed`` (to within the jitter where its spread is at the floor)."""
+    excess = jnp.maximum(speed.along_var - floor, _JITTER_FRACTION * floor)
+    follow = None if speed.follow is None else jnp.log(
+        jnp.stack([getattr(speed.follow, k) for k in lg.FOLLOW_PARAMS]))
+    return AlongParams(log_var=jnp.log(excess), gain=speed.gain, log_follow=follow)
+
+
+def speed_of(along: AlongParams, base: lg.SpeedModel, floor: float) -> lg.SpeedModel:
+    """The speed model of ``along`` with ``base``'s structure (window counts, lanes, statics)."""
+    follow = base.follow
+    if follow is not None:
+        follow = follow.replace(**{k: jnp.exp(along.log_follow[i]) for i, k in enumerate(lg.FOLLOW_PARAMS)})
+    return base.replace(along_var=floor + jnp.exp(along.log_var), gain=along.gain, follow=follow)
 
 
 def _factor(excess, jitter):
@@ -123,9 +158,10 @@ def _covariance(log_diag, off, floor):
     return jnp.stack([jnp.stack([c00, c01], -1), jnp.stack([c01, c11], -1)], -2)
 
 
-def init_params(lib: TubeLibrary, switch_prob: float = 0.0, temperature: float = 1.0
-                ) -> TubeParams:
-    """Parameters reproducing ``lib`` (to within the jitter at singular clocks).
+def init_params(lib: TubeLibrary, switch_prob: float = 0.0, temperature: float = 1.0,
+                speed: lg.SpeedModel | None = None) -> TubeParams:
+    """Parameters reproducing ``lib`` (to within the jitter at singular clocks), and ``speed``
+    when given (:func:`along_params`).
 
     switch_prob is clipped to [1e-4, 1 - 1e-4] so that its logit is finite.
     """
@@ -140,7 +176,8 @@ def init_params(lib: TubeLibrary, switch_prob: float = 0.0, temperature: float =
     dtype = lib.mean.dtype
     return TubeParams(mean=lib.mean, cov_log_diag=cov_d, cov_off=cov_o, disp_log_diag=disp_d,
                       disp_off=disp_o, log_temperature=jnp.asarray(np.log(temperature), dtype),
-                      switch_logit=jnp.asarray(np.log(p / (1.0 - p)), dtype))
+                      switch_logit=jnp.asarray(np.log(p / (1.0 - p)), dtype),
+                      along=None if speed is None else along_params(speed, floor))
 
 
 def params_to_library(params: TubeParams, base: TubeLibrary) -> TubeLibrary:
@@ -189,11 +226,11 @@ def tempered_intent_model(lib: TubeLibrary, window: int,
 
 
 def _traced_model(lib: TubeLibrary, successor, switch_prob, temperature, window: int,
-                  short_rule: str, cov_source: str) -> IntentModel:
+                  short_rule: str, cov_source: str, speed=None) -> IntentModel:
     """The IntentModel of make_intent_model, built from traced values (no host checks)."""
     model = IntentModel(lib=lib, window=likelihood_tables(lib, window, short_rule, cov_source),
                         pair=likelihood_tables(lib, 2, short_rule, cov_source),
-                        trans=Transitions(successor=successor, switch_prob=switch_prob))
+                        trans=Transitions(successor=successor, switch_prob=switch_prob), speed=speed)
     return temper_model(model, temperature)
 
 
@@ -221,11 +258,16 @@ def combine(s: ObjectiveSums):
     return man + fut, man, fut
 
 
-def _window_terms(model: IntentModel, fut: pr.FutureTables, obs, label, future, mask,
+def _window_terms(model: IntentModel, fut: pr.FutureTables, obs, label, future, mask, traffic,
                   scheme: str):
     log_post = window_posterior(model, obs, scheme)
     maneuver_nll = -logsumexp(log_post[label])
-    motion = pr.cruise_motion(model.lib, obs, fut.disp.shape[2])
+    h = fut.disp.shape[2]
+    if model.speed is None:
+        motion = pr.cruise_motion(model.lib, obs, h)
+    else:
+        motion = lg.speed_motion(model.lib, model.speed, obs, h, traffic)
+        motion = motion[:, None] if motion.ndim == 3 else motion      # traffic: a row per maneuver
     resid = future[None, None] - (obs[-1] + (fut.disp + motion))                     # (M, L, h, 2)
     mix = logsumexp(log_post[..., None] + gaussian_logpdf(resid, fut.chol), axis=(0, 1))
     count = jnp.sum(mask)
@@ -234,40 +276,46 @@ def _window_terms(model: IntentModel, fut: pr.FutureTables, obs, label, future, 
 
 
 def objective_sums(params: TubeParams, base: TubeLibrary, successor, windows: Windows, weight,
-                   *, scheme: str = "window", short_rule: str = "extrapolate",
-                   cov_source: str = "displacement", cov_mode: str = "displacement"
-                   ) -> ObjectiveSums:
+                   speed: lg.SpeedModel | None = None, *, scheme: str = "window",
+                   short_rule: str = "extrapolate", cov_source: str = "displacement",
+                   cov_mode: str = "displacement") -> ObjectiveSums:
     """Weighted objective sums of ``windows`` (a batch, leading axis N; weight (N,)).
 
-    Pure and jittable in params, the base library's arrays, successor (M,) int32 and the
-    windows; vmapped over windows.
+    Pure and jittable in params, the base library's arrays, successor (M,) int32, the windows
+    and ``speed`` (the along-road model whose structure ``params.along`` fills; None with
+    ``params.along`` None); vmapped over windows.
     """
     lib = params_to_library(params, base)
+    along = None if params.along is None else speed_of(params.along, speed, base.cov_floor)
     model = _traced_model(lib, successor, switch_prob_of(params), temperature_of(params),
-                          windows.obs.shape[1], short_rule, cov_source)
+                          windows.obs.shape[1], short_rule, cov_source, along)
     fut = pr.future_tables(model, windows.future.shape[1], cov_mode)
-    terms = jax.vmap(_window_terms, in_axes=(None, None, 0, 0, 0, 0, None))
+    terms = jax.vmap(_window_terms, in_axes=(None, None, 0, 0, 0, 0, 0, None))
     man, fut_nll, has = terms(model, fut, windows.obs, windows.label, windows.future,
-                              windows.future_mask, scheme)
+                              windows.future_mask, windows.traffic, scheme)
     w_future = weight * has
     return ObjectiveSums(maneuver_nll=jnp.sum(weight * man), weight=jnp.sum(weight),
                          future_nll=jnp.sum(w_future * fut_nll), future_weight=jnp.sum(w_future))
 
 
-def objective(params: TubeParams, base: TubeLibrary, successor, windows: Windows, **kwargs):
+def objective(params: TubeParams, base: TubeLibrary, successor, windows: Windows, speed=None,
+              **kwargs):
     """(objective, (maneuver term, future term)) of a batch of windows, equal weights;
     kwargs are :func:`objective_sums`' recognizer settings."""
     weight = jnp.ones(windows.label.shape, params.mean.dtype)
-    total, man, fut = combine(objective_sums(params, base, successor, windows, weight, **kwargs))
+    total, man, fut = combine(objective_sums(params, base, successor, windows, weight, speed, **kwargs))
     return total, (man, fut)
 
 
 def device_windows(w: Windows, dtype=jnp.float32) -> Windows:
-    """``w`` as JAX arrays, positions in ``dtype`` (float64 for gradient checks)."""
+    """``w`` as JAX arrays, positions (and the traffic's states) in ``dtype`` (float64 for
+    gradient checks)."""
+    cast = lambda x: jnp.asarray(x, dtype if np.issubdtype(np.asarray(x).dtype, np.floating) else None)
     return Windows(obs=jnp.asarray(w.obs, dtype), label=jnp.asarray(w.label, jnp.int32),
                    future=jnp.asarray(w.future, dtype),
                    future_mask=jnp.asarray(w.future_mask, bool),
-                   demo=jnp.asarray(w.demo, jnp.int32), end=jnp.asarray(w.end, jnp.int32))
+                   demo=jnp.asarray(w.demo, jnp.int32), end=jnp.asarray(w.end, jnp.int32),
+                   traffic=jax.tree.map(cast, w.traffic))
 
 
 def _chunked(w: Windows, chunk: int):
@@ -309,6 +357,8 @@ class RefineReport(NamedTuple):
       class_counts:   list of int, training windows per maneuver.
       val_accuracy, val_balanced_accuracy: [fitted, returned] most-likely-maneuver accuracy
                       and balanced accuracy on the validation windows.
+      along:          the along-road model refined with the tubes (:func:`along_summary` of
+                      the fitted and the returned one), or {} without one.
     """
 
     steps: int
@@ -333,6 +383,7 @@ class RefineReport(NamedTuple):
     class_counts: tuple = ()
     val_accuracy: tuple = ()
     val_balanced_accuracy: tuple = ()
+    along: dict = {}
 
     def summary(self) -> dict:
         """JSON-ready dict (curves as lists)."""
@@ -352,11 +403,15 @@ class RefineReport(NamedTuple):
         return f"stopped at the step cap ({self.steps} steps), not by early stopping; {still}"
 
 
-def _labels(temperature: bool, switch_prob: bool) -> TubeParams:
+def _labels(temperature: bool, switch_prob: bool):
+    """optax labels of a TubeParams (a function of it: the along-road part varies)."""
     train = lambda on: "train" if on else "freeze"
-    return TubeParams(mean="train", cov_log_diag="train", cov_off="train",
-                      disp_log_diag="train", disp_off="train",
-                      log_temperature=train(temperature), switch_logit=train(switch_prob))
+
+    def labels(params: TubeParams) -> TubeParams:
+        return jax.tree.map(lambda _: "train", params).replace(
+            log_temperature=train(temperature), switch_logit=train(switch_prob))
+
+    return labels
 
 
 def make_optimizer(name_or_tx, lr: float, temperature: bool, switch_prob: bool,
@@ -386,12 +441,12 @@ def _wrap_optimizer(inner, temperature, switch_prob, clip_norm):
                                              labels))
 
 
-def _weighted_objective(params, base, successor, windows, weight, **kwargs):
-    total, man, fut = combine(objective_sums(params, base, successor, windows, weight, **kwargs))
+def _weighted_objective(params, base, successor, windows, weight, speed, **kwargs):
+    total, man, fut = combine(objective_sums(params, base, successor, windows, weight, speed, **kwargs))
     return total, (man, fut)
 
 
-def _train_chunk(params, opt_state, start, key, train: Windows, train_weight, lib, successor, *,
+def _train_chunk(params, opt_state, start, key, train: Windows, train_weight, lib, successor, speed, *,
                  tx, n_train: int, batch: int, eval_every: int, settings: tuple):
     """``eval_every`` optimizer steps from step ``start``: (params, opt_state, losses)."""
 
@@ -399,7 +454,7 @@ def _train_chunk(params, opt_state, start, key, train: Windows, train_weight, li
         p, state = carry
         idx = jax.random.choice(jax.random.fold_in(key, step), n_train, (batch,), replace=False)
         (loss, _), grads = jax.value_and_grad(_weighted_objective, has_aux=True)(
-            p, lib, successor, jax.tree.map(lambda x: x[idx], train), train_weight[idx],
+            p, lib, successor, jax.tree.map(lambda x: x[idx], train), train_weight[idx], speed,
             **dict(settings))
         updates, state = tx.update(grads, state, p)
         return (optax.apply_updates(p, updates), state), loss
@@ -409,9 +464,9 @@ def _train_chunk(params, opt_state, start, key, train: Windows, train_weight, li
     return params, opt_state, losses
 
 
-def _validation(params, val: Windows, val_weight, lib, successor, *, settings: tuple):
+def _validation(params, val: Windows, val_weight, lib, successor, speed, *, settings: tuple):
     """combine() of the objective sums over chunked validation windows."""
-    sums = jax.lax.map(lambda bw: objective_sums(params, lib, successor, bw[0], bw[1],
+    sums = jax.lax.map(lambda bw: objective_sums(params, lib, successor, bw[0], bw[1], speed,
                                                  **dict(settings)), (val, val_weight))
     return combine(jax.tree.map(jnp.sum, sums))
 
@@ -493,8 +548,8 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
            short_rule: str = "extrapolate", cov_source: str = "displacement",
            cov_mode: str = "displacement", batch_size: int = 128, eval_every: int = 20,
            clip_norm: float = 10.0, class_weight: str = "none",
-           init_temperature: float | None = None, progress: bool | None = None
-           ) -> tuple[TubeLibrary, RefineReport]:
+           init_temperature: float | None = None, progress: bool | None = None,
+           speed: lg.SpeedModel | None = None) -> tuple[TubeLibrary, RefineReport]:
     """Refine ``lib`` on training windows with early stopping on validation windows.
 
     Args:
@@ -521,10 +576,14 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
       init_temperature: starting likelihood temperature; None: ``lib.temperature`` (1 for a
         fitted library, the stored value for a refined one).
       progress: a progress bar on stderr (None: only on a terminal).
+      speed: an along-road model (:class:`jaxrisk.intent.longitudinal.SpeedModel`, e.g. fitted
+        on the training windows) refined with the tubes: its spread, its linear gain and its
+        car-following law's four parameters (the ``traffic`` model needs the windows'
+        ``traffic``). None: the tubes' own along-road motion.
     Returns:
-      (refined TubeLibrary carrying its temperature, and its switch probability when
-      learned; RefineReport). Raises FloatingPointError when the objective becomes
-      non-finite.
+      (refined TubeLibrary carrying its temperature, its switch probability when learned,
+      and with ``speed`` the refined along-road model (``along``); RefineReport). Raises
+      FloatingPointError when the objective becomes non-finite.
     """
     if scheme not in WINDOW_SCHEMES:
         raise ValueError(f"scheme must be one of {WINDOW_SCHEMES}, got {scheme!r}")
@@ -543,6 +602,8 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
     validate_library(lib)
     _check_windows(lib, "training", train_windows)
     _check_windows(lib, "validation", val_windows)
+    if speed is not None:
+        _check_speed(lib, speed, train_windows, val_windows)
     # make_intent_model validates the window length against the tubes for this short_rule.
     base_model = make_intent_model(lib, train_windows.window, successors=successors,
                                    switch_prob=init_switch_prob, short_rule=short_rule,
@@ -551,7 +612,7 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
     settings = (("cov_mode", cov_mode), ("cov_source", cov_source), ("scheme", scheme),
                 ("short_rule", short_rule))
     t_init = lib.temperature if init_temperature is None else float(init_temperature)
-    params = init_params(lib, init_switch_prob, t_init)
+    params = init_params(lib, init_switch_prob, t_init, speed)
     m = lib.num_maneuvers
     train_weight = jnp.asarray(class_weights(train_windows.label, m, class_weight))
     val_class_weight = class_weights(val_windows.label, m, class_weight)
@@ -570,13 +631,13 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
     chunk_c, t_chunk = _compiled(
         _train_chunk, dict(tx=tx, n_train=n_train, batch=batch, eval_every=eval_every,
                            settings=settings),
-        params, opt_state, jnp.int32(0), key, train, train_weight, lib, successor)
+        params, opt_state, jnp.int32(0), key, train, train_weight, lib, successor, speed)
     val_c, t_val = _compiled(_validation, dict(settings=settings), params, val, val_weight, lib,
-                             successor)
+                             successor, speed)
     compile_s = t_chunk + t_val
 
     def val_now(p):
-        out = tuple(float(x) for x in val_c(p, val, val_weight, lib, successor))
+        out = tuple(float(x) for x in val_c(p, val, val_weight, lib, successor, speed))
         if not np.all(np.isfinite(out)):
             raise FloatingPointError(f"validation objective is {out[0]} at step {done}")
         return out
@@ -590,7 +651,7 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
     while done < steps and since_best < patience:
         t0 = time.perf_counter()
         params, opt_state, chunk_losses = chunk_c(params, opt_state, jnp.int32(done), key, train,
-                                                  train_weight, lib, successor)
+                                                  train_weight, lib, successor, speed)
         chunk_losses = np.asarray(jax.block_until_ready(chunk_losses), np.float64)
         train_s += time.perf_counter() - t0
         if not np.all(np.isfinite(chunk_losses)):
@@ -613,6 +674,11 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
     refined = lib if best_step == 0 else params_to_library(best_params, lib)
     refined = refined.replace(temperature=t_best,
                               switch_prob=s_best if switch_prob else lib.switch_prob)
+    along = {}
+    if speed is not None:
+        best_speed = speed if best_step == 0 else speed_of(best_params.along, speed, lib.cov_floor)
+        refined = refined.replace(along=best_speed)
+        along = {"fitted": along_summary(speed, lib), "refined": along_summary(best_speed, lib)}
     validate_library(refined)
     before = _classification(tempered_intent_model(lib, train_windows.window, successors,
                                                    init_switch_prob, t_init, short_rule,
@@ -632,15 +698,42 @@ def refine(lib: TubeLibrary, train_windows: Windows, val_windows: Windows, *, st
         stop_reason="early_stopping" if done < steps else "step_cap",
         class_weight=str(class_weight),
         class_counts=tuple(int(c) for c in np.bincount(train_windows.label, minlength=m)),
-        val_accuracy=(before[0], after[0]), val_balanced_accuracy=(before[1], after[1]))
+        val_accuracy=(before[0], after[0]), val_balanced_accuracy=(before[1], after[1]),
+        along=along)
     return refined, report
+
+
+def _check_speed(lib: TubeLibrary, speed: lg.SpeedModel, *windows: Windows) -> None:
+    w, h = windows[0].window, windows[0].horizon
+    if speed.along_var.shape != (lib.num_maneuvers, h):
+        raise ValueError(f"the along-road model's spread has shape {tuple(speed.along_var.shape)}, "
+                         f"the windows need ({lib.num_maneuvers}, {h})")
+    if speed.gain is not None:
+        lg.check_gain(speed, w, h)
+    if speed.follow is not None and any(win.traffic is None for win in windows):
+        raise ValueError("the traffic along-road model needs the other vehicles of every window "
+                         "(Windows.traffic)")
+
+
+def along_summary(speed: lg.SpeedModel, lib: TubeLibrary) -> dict:
+    """JSON-ready: the model's kind, its along-road standard deviation at the horizon per
+    maneuver (m), the gain's Frobenius norm and the law's parameters."""
+    out = {"kind": lg.speed_kind(speed),
+           "along_sd_at_horizon_m": dict(zip(lib.names, np.sqrt(np.asarray(speed.along_var)[:, -1]).tolist()))}
+    if speed.gain is not None:
+        out["gain_norm"] = float(np.linalg.norm(np.asarray(speed.gain)))
+    if speed.follow is not None:
+        out["follow"] = {k: float(getattr(speed.follow, k)) for k in lg.FOLLOW_PARAMS}
+    return out
 
 
 def refined_model(lib: TubeLibrary, report: RefineReport, window: int, successors=None,
                   short_rule: str = "extrapolate", cov_source: str = "displacement"
                   ) -> IntentModel:
-    """The recognizer of a refinement: its library, temperature and switch probability."""
-    return tempered_intent_model(lib, window, successors, report.switch_prob,
-                                 report.temperature, short_rule, cov_source)
+    """The recognizer of a refinement: its library, temperature and switch probability, and
+    the along-road model refined with it (``lib.along``)."""
+    model = tempered_intent_model(lib, window, successors, report.switch_prob,
+                                  report.temperature, short_rule, cov_source)
+    return model.replace(speed=lib.along)
 
 

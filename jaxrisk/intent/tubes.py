@@ -55,7 +55,10 @@ library's coordinates, compared with a scenario's layout before the library is u
 direction of travel, y to its left; ``"scenario"``: a scenario's world frame; ``""``:
 unknown); ``temperature`` and ``switch_prob``, the likelihood temperature and switch
 probability of a refinement (1 and None for a fitted library: the config's switch
-probability applies); ``source``, a free-text description of the fitting data.
+probability applies); ``source``, a free-text description of the fitting data. A refinement
+with an along-road model (``intent.longitudinal`` observed_speed, fitted_linear or traffic)
+also carries that model, refined with the tubes (``along``; None for a fitted library: the
+model is fitted wherever the recognizer is built).
 """
 
 from __future__ import annotations
@@ -106,6 +109,8 @@ class TubeLibrary:
                  start frame (module docstring).
       travel_axis, frame, temperature, switch_prob, source: static metadata (module
                  docstring); travel_axis (0, 0) when unknown.
+      along:     a refinement's along-road model (a
+                 :class:`jaxrisk.intent.longitudinal.SpeedModel`), or None.
     Padding (clocks >= length) repeats the last valid entry along every clock axis.
     """
 
@@ -123,6 +128,7 @@ class TubeLibrary:
     temperature: float = struct.field(pytree_node=False, default=1.0)
     switch_prob: float | None = struct.field(pytree_node=False, default=None)
     source: str = struct.field(pytree_node=False, default="")
+    along: object = None
 
     @property
     def num_maneuvers(self) -> int:
@@ -404,6 +410,8 @@ def _pad_clock(x, l_max: int, axes):
 #   temperature    ()           float64, > 0, likelihood temperature (1: fitted)
 #   switch_prob    ()           float64, refined switch probability, NaN: the config's
 #   source         ()           unicode str, what the library was fitted on
+#   along_*                     optional: the refined along-road model
+#                               (:func:`jaxrisk.intent.longitudinal.speed_arrays`)
 
 
 def _symmetric(a) -> np.ndarray:
@@ -428,7 +436,15 @@ def save_library(path: str | Path, lib: TubeLibrary) -> None:
              temperature=np.float64(lib.temperature),
              switch_prob=np.float64(np.nan if lib.switch_prob is None else lib.switch_prob),
              source=np.array(lib.source),
-             **{k: np.asarray(getattr(lib, k)) for k in _ARRAY_KEYS})
+             **{k: np.asarray(getattr(lib, k)) for k in _ARRAY_KEYS}, **_along_arrays(lib))
+
+
+def _along_arrays(lib: TubeLibrary) -> dict:
+    if lib.along is None:
+        return {}
+    # Imported here: the along-road models are defined on top of the tubes.
+    from .longitudinal import speed_arrays
+    return speed_arrays(lib.along)
 
 
 def _check_spd(name: str, a: np.ndarray):
@@ -479,6 +495,12 @@ def validate_library(lib: TubeLibrary) -> None:
         raise ValueError(f"temperature must be > 0, got {lib.temperature}")
     if lib.switch_prob is not None and not 0.0 <= lib.switch_prob <= 1.0:
         raise ValueError(f"switch_prob must be in [0, 1], got {lib.switch_prob}")
+    if lib.along is not None:
+        var = np.asarray(lib.along.along_var)
+        if var.ndim != 2 or var.shape[0] != m:
+            raise ValueError(f"along.along_var must be (M = {m}, h), got {var.shape}")
+        if not (np.all(np.isfinite(var)) and np.all(var > 0)):
+            raise ValueError("along.along_var must be finite and > 0")
 
 
 def load_library(path: str | Path) -> TubeLibrary:
@@ -514,6 +536,9 @@ def load_library(path: str | Path) -> TubeLibrary:
                       temperature=float(data.get("temperature", 1.0)),
                       switch_prob=None if math.isnan(switch) else switch,
                       source=str(data.get("source", "")))
+    if any(k.startswith("along_") for k in data):
+        from .longitudinal import speed_from_arrays
+        lib = lib.replace(along=speed_from_arrays(data))
     try:
         validate_library(lib)
     except ValueError as err:

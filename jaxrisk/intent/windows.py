@@ -26,6 +26,9 @@ class Windows:
       future_mask: (N, h) bool, True where ``future`` is a real observation.
       demo:        (N,) int32, index of the source demonstration.
       end:         (N,) int32, index in it of the newest observed point.
+      traffic:     the other vehicles at each window's newest point, a
+                   :class:`jaxrisk.intent.longitudinal.Traffic` with (N, K) fields (read by the
+                   ``traffic`` along-road model), or None: not recorded.
     """
 
     obs: np.ndarray
@@ -34,6 +37,7 @@ class Windows:
     future_mask: np.ndarray
     demo: np.ndarray
     end: np.ndarray
+    traffic: object = None
 
     @property
     def window(self) -> int:
