@@ -70,7 +70,6 @@ def reference_future_term(lib, successor, speed, w: wn.Windows, log_posts):
     v t dt + sum_j gain[j, t] e_j, covariance along_var[M, t] u u^T + (n^T C n) n n^T."""
     u = np.asarray(AXIS, np.float64)
     n = np.array([-u[1], u[0]])
-    dt = lib.control_period
     gain, var = np.asarray(speed.gain, np.float64), np.asarray(speed.along_var, np.float64)
     terms = []
     for k in range(len(w.label)):
