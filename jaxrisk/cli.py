@@ -254,7 +254,7 @@ def _cmd_refine(args) -> int:
 
     from .experiments.refine_report import config_demos, run_refine_report
     from .intent.from_config import (fit_library, fit_speed_windows, horizon_periods, load_checked_library,
-                                     read_config_tracks, rollout_windows, split_track_set)
+                                     read_config_tracks, rollout_windows, split_track_set, with_track_traffic)
     from .options import Longitudinal
     from .intent.refine import refine
     from .intent.tubes import save_library
@@ -270,7 +270,8 @@ def _cmd_refine(args) -> int:
     cfg = load_config(args.config)
     e, i = cfg.experiment, cfg.intent
     if args.tracks:
-        tracks = split_track_set(read_config_tracks(cfg, args.tracks, args.frame), _split(args), "train")
+        read = read_config_tracks(cfg, args.tracks, args.frame)
+        tracks = split_track_set(read, _split(args), "train")
         labelled = np.flatnonzero(tracks.demos.maneuver >= 0)
         if labelled.size < len(tracks.demos.lengths):
             print(f"{args.tracks}: {len(tracks.demos.lengths) - labelled.size} unlabelled track(s) "
@@ -298,8 +299,11 @@ def _cmd_refine(args) -> int:
                                 i.longitudinal == Longitudinal.TRAFFIC, lib)
         train, val = (every.take(np.flatnonzero(np.isin(every.demo, idx))) for idx in (train_idx, val_idx))
     else:
-        train = make_windows(demos.subset(train_idx), w, h, args.stride)
-        val = make_windows(demos.subset(val_idx), w, h, args.stride)
+        train, val = (make_windows(demos.subset(idx), w, h, args.stride) for idx in (train_idx, val_idx))
+        if args.tracks and i.longitudinal == Longitudinal.TRAFFIC:
+            # The other vehicles around a track: every track of the file (the scene column, its clock).
+            train, val = (with_track_traffic(lib, read, demos.subset(idx), win)
+                          for idx, win in ((train_idx, train), (val_idx, val)))
     try:
         if Longitudinal(i.longitudinal).speed_model:
             speed = fit_speed_windows(cfg, lib, train)
@@ -364,8 +368,10 @@ def _cmd_evaluate(args) -> int:
         what = f"fitted on {train_what}"
     else:
         raise SystemExit("jaxrisk evaluate: give --pfts, or training tracks (--train-tracks or --split) to fit on")
+    # With a split, the other vehicles around a track are every track of the file, either part.
     result = evaluate_tracks(cfg, lib, test, train, library=what,
-                             split=None if split is None else split.as_dict())
+                             split=None if split is None else split.as_dict(), scene=every,
+                             train_scene=every if split is not None else train)
     paths = write_evaluation(result, args.out, args.figure)
     print(summary_line(result))
     print(f"wrote {paths['json']}, {paths['markdown']} and {paths['figure']}")
@@ -398,10 +404,32 @@ def _cmd_check_world(args) -> int:
 
 
 def _cmd_convert(args) -> int:
+    if args.dataset == "lane-change-scenes":
+        return _convert_scenes(args)
     from .data.gps_lane_changes import convert
 
     result = convert(_gps_root(args), args.out)
     print(result.text)
+    return 0
+
+
+def _convert_scenes(args) -> int:
+    from .data.tracks import write_tracks_csv
+    from .intent.from_config import horizon_periods
+    from .world.demos import scene_demonstrations
+
+    cfg = load_config(args.config)
+    if cfg.kind != "lane_change":
+        raise SystemExit(f"jaxrisk convert lane-change-scenes: {args.config} is of kind {cfg.kind}, not lane_change")
+    e = cfg.experiment
+    per = args.per_maneuver or e.demos_per_maneuver
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, seed in (("train", e.demo_seed), ("test", e.heldout_seed)):
+        demos, scene = scene_demonstrations(cfg, seed, per, horizon_periods(cfg))
+        write_tracks_csv(out / f"{name}.csv", demos, scene=scene)
+        print(f"wrote {out / name}.csv: {per} drivers per maneuver (seed {seed}) and the "
+              f"{int((demos.maneuver < 0).sum())} vehicles around them, {len(set(scene))} scenes")
     return 0
 
 
@@ -551,8 +579,13 @@ def _add_data_commands(sub) -> None:
     s.set_defaults(func=_cmd_check_world)
 
     s = sub.add_parser("convert", help="convert recordings to the generic tracks CSV")
-    s.add_argument("dataset", choices=["gps-lane-changes"])
+    s.add_argument("dataset", choices=["gps-lane-changes", "lane-change-scenes"],
+                   help="the GPS recordings, or the lane-change world's demonstration drivers with the "
+                        "vehicles around them (a scene per rollout, one clock; train.csv and test.csv)")
     s.add_argument("--data", default=None, help=gps_help)
+    s.add_argument("--config", default="lane_change", help="lane-change-scenes: the scenario")
+    s.add_argument("--per-maneuver", type=int, default=None,
+                   help="lane-change-scenes: drivers per maneuver (default: experiment.demos_per_maneuver)")
     s.add_argument("--out", required=True, help="directory for train.csv and test_<receiver>.csv")
     s.set_defaults(func=_cmd_convert)
 

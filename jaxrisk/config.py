@@ -376,9 +376,9 @@ def _validate(cfg: ScenarioConfig) -> None:
              f"intent.successors has {len(i.successors)} entries for {len(a.maneuvers)} maneuvers")
     for k, s in enumerate(i.successors):
         _require(s in a.maneuvers or s == "hold", f"intent.successors[{k}] = {s!r} is not a maneuver or 'hold'")
-    _require(i.longitudinal != "traffic" or cfg.kind == "lane_change",
-             f"intent.longitudinal = 'traffic' needs the vehicles around each driver, which only the lane-change "
-             f"world records (kind lane_change), not kind {cfg.kind}")
+    _require(i.longitudinal != "traffic" or cfg.kind in ("lane_change", ScenarioKind.RECORDED),
+             f"intent.longitudinal = 'traffic' needs the vehicles around each driver, which the lane-change "
+             f"world records (kind lane_change) and recorded tracks give (kind recorded), not kind {cfg.kind}")
     if cfg.kind == ScenarioKind.RECORDED:
         # Recorded data: any maneuver names; nothing is simulated or planned.
         return

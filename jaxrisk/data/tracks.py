@@ -462,6 +462,61 @@ def read_track_set(
     return TrackSet(demos, issues, info, scene_axes, path)
 
 
+NEIGHBOUR_SLOTS = 8
+"""Other vehicles kept per window by :func:`scene_neighbours`: the nearest present ones."""
+
+
+def scene_neighbours(every: TrackSet, track_id, end, slots: int = NEIGHBOUR_SLOTS):
+    """The other vehicles around windows of recorded tracks: (points (N, K, 2, 2) float32, each one's
+    positions one control period before and at the window's newest point, valid (N, K) bool).
+
+    Window n is of the track of ``every`` with id ``track_id[n]``, its newest point at index
+    ``end[n]``, i.e. at time ``t_start + end * control_period`` on the file's clock. The other vehicles are the tracks of ``every`` in the same scene and in the same
+    frame (frame "world": travelling the same way along the scene's road, so their coordinates are
+    the window's) that are recorded at both times, their positions linearly interpolated between
+    their resampled points; the ``slots`` nearest at the newest time are kept (K = ``slots``; the
+    rest padding, invalid). The scene column says which tracks share a road and ``t`` must then be
+    one clock for them all; a file without it is one scene.
+    """
+    dt = every.demos.control_period
+    index = {int(tid): k for k, tid in enumerate(every.demos.seeds)}
+    own = np.array([index[int(tid)] for tid in np.asarray(track_id)], np.int64)
+    pos, lengths = np.asarray(every.demos.positions, np.float64), np.asarray(every.demos.lengths)
+    start = np.asarray(every.info.t_start, np.float64)
+    stop = start + (lengths - 1) * dt
+    group = [f"{s}|{a[0]:.6f},{a[1]:.6f}" for s, a in zip(every.info.scene, np.asarray(every.info.axis))]
+    group = np.unique(np.asarray(group), return_inverse=True)[1]
+    end = np.asarray(end, np.int64)
+    t_now = start[own] + end * dt
+    points = np.zeros((len(own), slots, 2, 2), np.float32)
+    valid = np.zeros((len(own), slots), bool)
+    slack = _GRID_SLACK * dt
+    order = np.argsort(own, kind="stable")
+    tracks_seen, first = np.unique(own[order], return_index=True)
+    for track, rows in zip(tracks_seen, np.split(order, first[1:])):         # each track's windows
+        times = t_now[rows, None] + np.array([-dt, 0.0])                       # (R, 2)
+        others = np.flatnonzero((group == group[track]) & (start <= times[:, 0].max() + slack)
+                                & (stop >= times[:, 1].min() - slack))
+        others = others[others != track]
+        if others.size == 0:
+            continue
+        k = (times[:, None, :] - start[None, others, None]) / dt               # (R, O, 2)
+        last = (lengths[others] - 1)[None, :, None]
+        present = np.all((k >= -_GRID_SLACK) & (k <= last + _GRID_SLACK), axis=-1)     # (R, O)
+        k = np.clip(k, 0.0, last)
+        lo = np.floor(k).astype(np.int64)
+        hi = np.minimum(lo + 1, last)
+        frac = (k - lo)[..., None]
+        o = others[None, :, None]
+        at = pos[o, lo] * (1 - frac) + pos[o, hi] * frac                        # (R, O, 2, 2)
+        dist = np.linalg.norm(at[:, :, 1] - pos[track, end[rows]][:, None], axis=-1)
+        near = np.argsort(np.where(present, dist, np.inf), axis=1, kind="stable")[:, :slots]
+        take = min(slots, others.size)
+        points[rows, :take] = np.take_along_axis(at, near[..., None, None], axis=1)
+        valid[rows, :take] = np.take_along_axis(present, near, axis=1)
+    return points, valid
+
+
 def write_tracks_csv(path: str | Path, demos: Demonstrations,
                      t_start: np.ndarray | None = None, scene=None,
                      event_t: np.ndarray | None = None) -> None:

@@ -52,8 +52,9 @@ import numpy as np
 from ..config import ScenarioConfig
 from ..data.tracks import TrackSet
 from ..intent import metrics as mt
-from ..intent.from_config import check_tracks_frame, intent_model
-from ..intent.longitudinal import SpeedModel, fit_speed_model
+from ..intent.from_config import (carried_speed, check_tracks_frame, fit_speed_windows, intent_model,
+                                  with_track_traffic)
+from ..intent.longitudinal import SpeedModel
 from ..intent.perception import horizon_periods
 from ..intent.tubes import TubeLibrary
 from ..intent.windows import Windows, make_windows
@@ -174,24 +175,32 @@ def _errors(err: np.ndarray, mask: np.ndarray, rows: np.ndarray) -> dict:
             "fde_m": float(e[np.arange(len(rows)), last].mean())}
 
 
-def training_speed(cfg: ScenarioConfig, lib: TubeLibrary, train: TrackSet | None) -> SpeedModel | None:
-    """With ``intent.longitudinal = "observed_speed"`` or ``"fitted_linear"``, the model fitted on
-    the windows of the labelled training tracks (:mod:`jaxrisk.intent.longitudinal`); else None."""
+def training_speed(cfg: ScenarioConfig, lib: TubeLibrary, train: TrackSet | None,
+                   scene: TrackSet | None = None) -> SpeedModel | None:
+    """With ``intent.longitudinal`` a speed model (:mod:`jaxrisk.intent.longitudinal`): the one a
+    refined library carries, else the model fitted on the windows of the labelled training tracks
+    (the ``traffic`` model with the other vehicles of ``scene``, default ``train``: the file they
+    were read from); else None."""
     along = Longitudinal(cfg.intent.longitudinal)
     if not along.speed_model:
         return None
+    carried = carried_speed(cfg, lib)
+    if carried is not None:
+        return carried
     if train is None:
         raise ValueError(f"intent.longitudinal = {str(along)!r} is fitted on the training tracks: "
                          "give --train-tracks or --split")
-    win = training_windows(cfg, train)
-    return fit_speed_model(lib, win.obs, win.future, win.label, win.future_mask,
-                           fit_gain=along == Longitudinal.FITTED_LINEAR)
+    win = training_windows(cfg, train, lib if along == Longitudinal.TRAFFIC else None, scene)
+    return fit_speed_windows(cfg, lib, win)
 
 
-def training_windows(cfg: ScenarioConfig, train: TrackSet) -> Windows:
-    """The windows of the labelled training tracks, cut as the test tracks are."""
-    labelled = np.flatnonzero(train.demos.maneuver >= 0)
-    return make_windows(train.demos.subset(labelled), cfg.intent.window, horizon_periods(cfg), cfg.recorded.stride)
+def training_windows(cfg: ScenarioConfig, train: TrackSet, lib: TubeLibrary | None = None,
+                     scene: TrackSet | None = None) -> Windows:
+    """The windows of the labelled training tracks, cut as the test tracks are; with ``lib`` also
+    the other vehicles of ``scene`` (default ``train``) around each (``Windows.traffic``)."""
+    demos = train.demos.subset(np.flatnonzero(train.demos.maneuver >= 0))
+    windows = make_windows(demos, cfg.intent.window, horizon_periods(cfg), cfg.recorded.stride)
+    return windows if lib is None else with_track_traffic(lib, train if scene is None else scene, demos, windows)
 
 
 def threshold_baseline(cfg: ScenarioConfig, train: TrackSet | None, names) -> dict:
@@ -217,9 +226,12 @@ def threshold_baseline(cfg: ScenarioConfig, train: TrackSet | None, names) -> di
 
 def evaluate_tracks(cfg: ScenarioConfig, lib: TubeLibrary, test: TrackSet,
                     train: TrackSet | None = None, *, library: str = "",
-                    split: dict | None = None, progress: bool | None = None) -> dict:
+                    split: dict | None = None, progress: bool | None = None,
+                    scene: TrackSet | None = None, train_scene: TrackSet | None = None) -> dict:
     """The ``eval.json`` payload (module docstring) of ``lib`` on the ``test`` tracks;
-    ``train`` (the training tracks, for the threshold baseline) may be None."""
+    ``train`` (the training tracks, for the threshold baseline) may be None. ``scene``,
+    ``train_scene``: the track files the test and training tracks were read from (default: the
+    tracks themselves), whose other vehicles the ``traffic`` along-road model reads."""
     t0 = time.perf_counter()
     names = tuple(cfg.agents.maneuvers)
     if tuple(lib.names) != names:
@@ -236,7 +248,9 @@ def evaluate_tracks(cfg: ScenarioConfig, lib: TubeLibrary, test: TrackSet,
     demos = test.demos.subset(labelled)
     info = type(test.info)(*(np.asarray(f)[labelled] for f in test.info))
     windows = make_windows(demos, w, h, cfg.recorded.stride)
-    out = recognizer_outcomes(cfg, lib, windows, progress, speed=training_speed(cfg, lib, train))
+    if i.longitudinal == Longitudinal.TRAFFIC:
+        windows = with_track_traffic(lib, test if scene is None else scene, demos, windows)
+    out = recognizer_outcomes(cfg, lib, windows, progress, speed=training_speed(cfg, lib, train, train_scene))
 
     log_probs = np.asarray(out.log_probs, np.float64)
     probs = np.exp(log_probs)

@@ -25,7 +25,9 @@ Protocol (``real_eval``; writes ``real_eval.json``):
   latency -6 s.
 - Along-road model. ``observed_speed``: the fitted tubes with the observed-speed along-road
   model (:mod:`jaxrisk.intent.longitudinal`, its spread fitted on every training window);
-  ``fitted_linear``: the same plus its linear gain, fitted on those windows.
+  ``fitted_linear``: the same plus its linear gain, fitted on those windows;
+  ``fitted_linear_refined``: the tubes and that model refined together (below), starting from
+  the model fitted on the refinement's training windows.
 - Baselines. Constant velocity (last two points) for ADE/FDE; a lateral-speed threshold
   classifier: v = (y_newest - y_oldest) / ((w - 1) * 1 s), change_left when v > theta,
   change_right when v < -theta, else keep_lane, with theta maximising balanced accuracy
@@ -184,9 +186,14 @@ def real_eval(root=DATA_ROOT, *, window: int = WINDOW, horizon: int = HORIZON,
                                 **(REFINE_QUICK if quick else REFINE))
     every = wn.make_windows(demos, window, horizon, 1)
     before = make_intent_model(lib, window, successors=list(SUCCESSORS))
-    fit = lambda gain: fit_speed_model(lib, every.obs, every.future, every.label, every.future_mask, fit_gain=gain)
+    fit = lambda w, gain: fit_speed_model(lib, w.obs, w.future, w.label, w.future_mask, fit_gain=gain)
+    # The tubes and the fitted linear model refined together, from the model fitted on the training split.
+    joint, joint_report = rf.refine(lib, train, val, seed=seed, successors=list(SUCCESSORS), speed=fit(train, True),
+                                    **(REFINE_QUICK if quick else REFINE))
     models = {"before": before, "after": rf.refined_model(refined, report, window, list(SUCCESSORS)),
-              "observed_speed": before.replace(speed=fit(False)), "fitted_linear": before.replace(speed=fit(True))}
+              "observed_speed": before.replace(speed=fit(every, False)),
+              "fitted_linear": before.replace(speed=fit(every, True)),
+              "fitted_linear_refined": rf.refined_model(joint, joint_report, window, list(SUCCESSORS))}
     result = {"models": {}}
     for name, model in models.items():
         out = mt.window_outcomes(model, test)
@@ -205,7 +212,7 @@ def real_eval(root=DATA_ROOT, *, window: int = WINDOW, horizon: int = HORIZON,
         lambda sel: mt.classification_summary(onehot[sel], test.label[sel]), pred_thr)
     result["models"]["constant_velocity"] = cv
     result.update(
-        refine=report.summary(), threshold_mps=theta,
+        refine=report.summary(), refine_fitted_linear=joint_report.summary(), threshold_mps=theta,
         windows={"train_gps_windows": int(len(demos.lengths)),
                  "train": int(len(train.label)), "val": int(len(val.label)),
                  "test_gps_windows": {r: int((test_set.meta.receiver == i).sum())
@@ -243,7 +250,7 @@ def format_result(result: dict) -> str:
              f"{'detect':>8s}{'lat.med':>8s}"]
     fmt = lambda d, k, spec: format(d[k], spec) if d.get(k) is not None else "-".rjust(
         int(spec.split(".")[0]))
-    for name in ("before", "after", "observed_speed", "fitted_linear", "threshold"):
+    for name in ("before", "after", "observed_speed", "fitted_linear", "fitted_linear_refined", "threshold"):
         for rec, d in result["models"][name].items():
             lines.append(f"{name + ' ' + rec:18s}{fmt(d, 'accuracy', '7.3f')}"
                          f"{fmt(d, 'brier', '7.3f')}{fmt(d, 'maneuver_nll', '7.2f')}"

@@ -384,7 +384,9 @@ def render_report(out: Path, timings: dict, settings: ReproduceSettings = FULL, 
                      f"{r.get('status', 'ok')} |")
     ref = json.loads((out / "refine" / "refine.json").read_text())
     lines += ["", "## Tube refinement (held-out splits)", "",
-              "| dataset | metric | before | after |", "|---|---|---|---|"]
+              "Where a dataset's along-road model is a speed model (`longitudinal`), it is refined with the "
+              "tubes; " + ", ".join(f"{n}: {d.get('longitudinal', 'tube')}" for n, d in ref["datasets"].items()) + ".",
+              "", "| dataset | metric | before | after |", "|---|---|---|---|"]
     for name, d in ref["datasets"].items():
         for k in sorted(set(d["before"]) & set(d["after"])):
             b, a = d["before"][k], d["after"][k]

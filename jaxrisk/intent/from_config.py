@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 from ..config import ScenarioConfig
-from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set
+from ..data.tracks import STRAIGHT_SHARE, TrackSet, read_track_set, scene_neighbours
 from ..options import Longitudinal, TrackFrame
 from ..world.demos import demonstration_rollouts, generate_demonstrations, load_demonstrations
 from .filter import IntentModel, library_intent_model
@@ -193,9 +193,9 @@ def fit_traffic_windows(cfg: ScenarioConfig, lib: TubeLibrary, obs, future, labe
     """The ``traffic`` model fitted on these windows (:func:`fit_traffic_model`): the law's lanes
     from the config's lane width, its bumper gaps from the vehicle length, its braking limited as
     the world's."""
-    if cfg.kind != "lane_change":
+    if cfg.kind not in ("lane_change", "recorded"):
         raise ValueError(f"{cfg.name}: intent.longitudinal = 'traffic' needs the vehicles around each driver, "
-                         "which only the lane-change world records (recorded tracks: not yet)")
+                         "which the lane-change world and recorded tracks with a common clock give")
     w = cfg.world
     follow = car_following(lib, w.lane_width_m, w.vehicle_length_m, w.max_decel_mps2, substeps=w.substeps)
     return fit_traffic_model(lib, obs, future, label, traffic, follow, future_mask)
@@ -228,11 +228,23 @@ def rollout_windows(cfg: ScenarioConfig, seed: int, per_maneuver: int, stride: i
         if lib is None:
             raise ValueError("rollout_windows(scene=True) needs the library (its road axis)")
         others, valid = track_scene_windows(others[0], demos.lengths, window)
-        traffic = jax.tree.map(np.asarray, jax.vmap(lambda ws, ok: traffic_from_windows(lib, ws, ok))(
-            others[pair], valid[pair]))
+        traffic = _traffic(lib, others[pair], valid[pair])
     return Windows(obs=obs[pair], label=np.asarray(demos.maneuver)[demo].astype(np.int32), future=future[pair],
                    future_mask=np.ones(future[pair].shape[:2], bool), demo=demo.astype(np.int32),
                    end=end.astype(np.int32), traffic=traffic)
+
+
+def _traffic(lib: TubeLibrary, points, valid):
+    """The batched Traffic (NumPy) of the other vehicles' last two points (N, K, 2, 2), valid (N, K)."""
+    return jax.tree.map(np.asarray, jax.vmap(lambda ws, ok: traffic_from_windows(lib, ws, ok))(points, valid))
+
+
+def with_track_traffic(lib: TubeLibrary, every: TrackSet, demos, windows: Windows) -> Windows:
+    """``windows`` (cut from ``demos``, recorded tracks of the file read as ``every``) with the other
+    vehicles of ``every`` around each (:func:`jaxrisk.data.tracks.scene_neighbours`: the same scene,
+    on the file's clock)."""
+    ids = np.asarray(demos.seeds)[np.asarray(windows.demo)]
+    return windows.replace(traffic=_traffic(lib, *scene_neighbours(every, ids, windows.end)))
 
 
 def calibrate_mismatch(cfg: ScenarioConfig, model: IntentModel) -> MismatchCalibration:

@@ -222,6 +222,32 @@ def demonstration_rollouts(cfg: ScenarioConfig, seed: int, per_maneuver: int, ex
     return demos, tracks, SceneTracks(positions=scene_tracks, valid=np.asarray(scene_valid, bool))
 
 
+def scene_demonstrations(cfg: ScenarioConfig, seed: int, per_maneuver: int, extra_steps: int):
+    """The rollouts of :func:`demonstration_rollouts` (with ``scene``) as recorded tracks on one clock:
+    (Demonstrations, scene (N,) str). Rollout k gives track ``k * V`` (its driver, labelled with its
+    maneuver, from the W - 1 history points to ``extra_steps`` past its demonstration's end, so the
+    windows with a whole future recorded are those of the held-out protocol) and tracks
+    ``k * V + 1 + j`` (the active other vehicles, the ego first, unlabelled, the whole rollout), all of scene
+    ``"<seed>-<k>"``, point i at time i control periods: what a recording of several vehicles on one
+    road holds (``jaxrisk convert lane-change-scenes``)."""
+    demos, tracks, scene = demonstration_rollouts(cfg, seed, per_maneuver, extra_steps, scene=True)
+    n, steps, others = scene.positions.shape[:3]
+    history = steps - demos.positions.shape[1] - extra_steps                # W - 1
+    stride = others + 1
+    rows = [(k * stride, tracks[k], int(demos.maneuver[k]), k, history + int(demos.lengths[k]) + extra_steps)
+            for k in range(n)]
+    rows += [(k * stride + 1 + j, scene.positions[k, :, j], -1, k, steps)
+             for k in range(n) for j in range(others) if scene.valid[k, j]]
+    rows.sort(key=lambda r: r[0])
+    lengths = np.array([r[4] for r in rows], np.int32)
+    positions = np.stack([np.where((np.arange(steps) < r[4])[:, None], r[1], r[1][r[4] - 1]) for r in rows])
+    out = Demonstrations(positions=positions.astype(np.float32), lengths=lengths,
+                         maneuver=np.array([r[2] for r in rows], np.int32),
+                         seeds=np.array([r[0] for r in rows], np.int64), maneuver_names=demos.maneuver_names,
+                         control_period=demos.control_period)
+    return out, np.array([f"{seed}-{r[3]}" for r in rows])
+
+
 def save_demonstrations(path: str | Path, demos: Demonstrations) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
