@@ -97,6 +97,9 @@ def synthetic_refinement(cfg, demos, heldout, settings: RefineSettings = FULL) -
     models = {"before": make_intent_model(lib, w, successors=successors,
                                           switch_prob=i.switch_prob).replace(speed=speed),
               "after": refined_model(refined, report, w, successors)}
+    if speed is not None:
+        # What the along-road parameters add: the refined tubes with the model as fitted.
+        models["after_fitted_along"] = models["after"].replace(speed=speed)
     result = {"scenario": cfg.name, "maneuvers": list(lib.names), "window": w, "horizon_steps": h,
               "control_period_s": cfg.world.control_period_s,
               "longitudinal": "tube" if speed is None else str(i.longitudinal),
