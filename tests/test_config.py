@@ -109,8 +109,8 @@ def test_cli_reports_input_errors_without_traceback(tmp_path, capsys):
 
 
 def test_shipped_configs_load_by_name_and_path(tmp_path, monkeypatch):
-    assert shipped_configs() == ("gps_lane_changes", "lane_change", "lane_change_shifted", "left_turn",
-                                 "left_turn_shifted")
+    assert shipped_configs() == ("gps_lane_changes", "lane_change", "lane_change_scenes", "lane_change_shifted",
+                                 "left_turn", "left_turn_shifted")
     monkeypatch.chdir(tmp_path)  # names resolve wherever the user is
     by_name = load_config("left_turn")
     assert by_name == load_config(CONFIGS / "left_turn.toml")

@@ -134,9 +134,11 @@ def test_config_requires_the_cruise_frame():
     lane = load_config("lane_change")
     assert lane.intent.longitudinal == "fitted_linear"
     assert replace(lane, intent=dataclasses.replace(lane.intent, longitudinal="traffic")).intent.longitudinal == "traffic"
+    # Recorded tracks give the other vehicles (a scene column on one clock); the left turn does not.
     gps = load_config("gps_lane_changes")
-    with pytest.raises(ConfigError, match="intent.longitudinal = 'traffic'"):
-        replace(gps, intent=dataclasses.replace(gps.intent, longitudinal="traffic"))
+    assert replace(gps, intent=dataclasses.replace(gps.intent, longitudinal="traffic")).intent.longitudinal == "traffic"
+    with pytest.raises(ConfigError, match="intent.longitudinal = 'traffic' needs the vehicles around"):
+        replace(cfg, intent=dataclasses.replace(cfg.intent, longitudinal="traffic", frame="cruise"))
 
 
 def test_prediction_is_jittable_and_batched(lib):

@@ -75,6 +75,7 @@ from flax import struct
 
 from ..options import Reference, values
 from . import dtw
+from .speed_model import speed_arrays, speed_from_arrays
 
 REFERENCES = values(Reference)
 FORMAT_VERSION = 2
@@ -110,7 +111,7 @@ class TubeLibrary:
       travel_axis, frame, temperature, switch_prob, source: static metadata (module
                  docstring); travel_axis (0, 0) when unknown.
       along:     a refinement's along-road model (a
-                 :class:`jaxrisk.intent.longitudinal.SpeedModel`), or None.
+                 :class:`jaxrisk.intent.speed_model.SpeedModel`), or None.
     Padding (clocks >= length) repeats the last valid entry along every clock axis.
     """
 
@@ -411,7 +412,7 @@ def _pad_clock(x, l_max: int, axes):
 #   switch_prob    ()           float64, refined switch probability, NaN: the config's
 #   source         ()           unicode str, what the library was fitted on
 #   along_*                     optional: the refined along-road model
-#                               (:func:`jaxrisk.intent.longitudinal.speed_arrays`)
+#                               (:func:`jaxrisk.intent.speed_model.speed_arrays`)
 
 
 def _symmetric(a) -> np.ndarray:
@@ -440,11 +441,7 @@ def save_library(path: str | Path, lib: TubeLibrary) -> None:
 
 
 def _along_arrays(lib: TubeLibrary) -> dict:
-    if lib.along is None:
-        return {}
-    # Imported here: the along-road models are defined on top of the tubes.
-    from .longitudinal import speed_arrays
-    return speed_arrays(lib.along)
+    return {} if lib.along is None else speed_arrays(lib.along)
 
 
 def _check_spd(name: str, a: np.ndarray):
@@ -537,7 +534,6 @@ def load_library(path: str | Path) -> TubeLibrary:
                       switch_prob=None if math.isnan(switch) else switch,
                       source=str(data.get("source", "")))
     if any(k.startswith("along_") for k in data):
-        from .longitudinal import speed_from_arrays
         lib = lib.replace(along=speed_from_arrays(data))
     try:
         validate_library(lib)
