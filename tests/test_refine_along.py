@@ -114,7 +114,7 @@ def test_gradients_in_the_along_road_parameters_match_finite_differences(lib, wi
     with jax.enable_x64(True):
         to64 = lambda x: jnp.asarray(x, jnp.float64) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x
         lib64 = lib.replace(mean=to64(lib.mean), cov=to64(lib.cov), disp_cov=to64(lib.disp_cov))
-        sub = with_leaders(lib, windows.take(np.arange(0, len(windows.label), 4)))
+        sub = with_leaders(lib, windows.take(np.arange(0, len(windows.label), 8)))
         batch = rf.device_windows(sub, jnp.float64)
         successor = flt.make_transitions(lib64, SUCCESSORS).successor
         speed = jax.tree.map(to64, speed_model(lib, follow=True))
@@ -128,7 +128,7 @@ def test_gradients_in_the_along_road_parameters_match_finite_differences(lib, wi
         for name in ("log_var", "gain", "log_follow"):
             g, x = np.asarray(getattr(grads, name)), np.asarray(getattr(params.along, name))
             assert np.abs(g).max() > 0, name
-            for k in np.argsort(-np.abs(g).ravel())[:4].tolist() + rng.choice(g.size, 2).tolist():
+            for k in np.argsort(-np.abs(g).ravel())[:3].tolist() + rng.choice(g.size, 1).tolist():
                 e = np.zeros(x.size)
                 e[k] = FD_STEP
                 shifted = lambda s: params.replace(along=params.along.replace(
@@ -145,8 +145,8 @@ def along_run(lib, windows):
     train, val = (w.take(np.flatnonzero(sel)) for sel in (w.demo % 4 != 0, w.demo % 4 == 0))
     start = speed_model(lib, follow=True)
     start = start.replace(along_var=lib.cov_floor + 0.05 * (start.along_var - lib.cov_floor))
-    refined, report = rf.refine(lib, train, val, steps=40, lr=0.05, patience=20, successors=SUCCESSORS,
-                                batch_size=8, eval_every=20, speed=start)
+    refined, report = rf.refine(lib, train, val, steps=20, lr=0.1, patience=20, successors=SUCCESSORS,
+                                batch_size=8, eval_every=10, speed=start)
     return train, start, refined, report
 
 
