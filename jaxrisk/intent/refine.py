@@ -31,7 +31,11 @@ likelihood and prediction only use mean differences, so a common shift is a free
 direction), per-clock covariances and per-(clock, clock) displacement covariances, each as
 ``L L^T + cov_floor I`` with L lower triangular with log-parametrised diagonal, so every
 covariance stays symmetric positive definite with eigenvalues >= cov_floor; optionally
-log T and logit(switch_prob). The switch probability only enters the recursive scheme (the
+log T and logit(switch_prob); with an along-road speed model (``speed``,
+:mod:`jaxrisk.intent.longitudinal`) also its parameters (:class:`AlongParams`: the spread, the
+linear gain, the car-following law's A, b, T, s0), d then being the tubes' across-road
+displacement plus the model's along-road motion and C its covariance, exactly as the predictor
+uses them. The switch probability only enters the recursive scheme (the
 window scheme's prior is uniform, and prediction does not branch on switches). A parameter
 the recognizer settings do not read (e.g. ``cov`` when the likelihood's ``cov_source`` and
 the prediction's ``cov_mode`` are both "displacement") gets a zero gradient and keeps its
