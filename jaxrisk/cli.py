@@ -297,7 +297,7 @@ def _cmd_refine(args) -> int:
         # model, the vehicles around them): the windows the along-road model is fitted on.
         every = rollout_windows(cfg, e.demo_seed, e.demos_per_maneuver, args.stride,
                                 i.longitudinal == Longitudinal.TRAFFIC, lib)
-        train, val = (every.take(np.flatnonzero(np.isin(every.demo, idx))) for idx in (train_idx, val_idx))
+        train, val = every.of_demos(train_idx), every.of_demos(val_idx)
     else:
         train, val = (make_windows(demos.subset(idx), w, h, args.stride) for idx in (train_idx, val_idx))
         if args.tracks and i.longitudinal == Longitudinal.TRAFFIC:

@@ -82,7 +82,7 @@ def synthetic_refinement(cfg, demos, heldout, settings: RefineSettings = FULL) -
         scene = i.longitudinal == Longitudinal.TRAFFIC
         per = len(demos.lengths) // len(lib.names)
         every = rollout_windows(cfg, cfg.experiment.demo_seed, per, settings.stride, scene, lib)
-        train, val = (every.take(np.flatnonzero(np.isin(every.demo, idx))) for idx in (train_idx, val_idx))
+        train, val = every.of_demos(train_idx), every.of_demos(val_idx)
         test = rollout_windows(cfg, cfg.experiment.heldout_seed, len(heldout.lengths) // len(lib.names),
                                settings.stride, scene, lib)
         speed = fit_speed_windows(cfg, lib, train)

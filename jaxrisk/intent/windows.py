@@ -51,6 +51,10 @@ class Windows:
         idx = np.asarray(idx)
         return jax.tree.map(lambda x: np.asarray(x)[idx], self)
 
+    def of_demos(self, demos) -> "Windows":
+        """The windows cut from the demonstrations ``demos`` (indices, as ``demo``)."""
+        return self.take(np.flatnonzero(np.isin(self.demo, demos)))
+
 
 def make_windows(demos, window: int, horizon: int, stride: int = 1) -> Windows:
     """Cut every (window, label, future) triple of ``demos`` (module docstring); host-side.
