@@ -108,7 +108,9 @@ def test_pruning_accounts_for_all_mass(lib, model):
        st.sampled_from([1, 32, 50]), st.booleans())
 def test_select_branches_matches_a_stable_sort(seed, n, eps, cap, ties):
     """Against NumPy: the top states by probability (ties to the lower index, as lax.top_k),
-    those >= eps and always the first kept; padding repeats the last index with prob 0."""
+    those >= eps and always the first kept, in that order; the other slots hold valid states
+    with prob 0 (which ones is not part of the contract: the pruned states enter the top-k as
+    -inf)."""
     rng = np.random.default_rng(seed)
     logits = rng.normal(0, rng.uniform(0.1, 6.0), n)
     if ties:  # few distinct values, some states impossible
@@ -122,7 +124,8 @@ def test_select_branches_matches_a_stable_sort(seed, n, eps, cap, ties):
     keep = (top >= np.float32(eps)) | (np.arange(order.size) == 0)
     expected_valid = np.pad(keep, (0, cap - order.size))
     np.testing.assert_array_equal(valid, expected_valid)
-    np.testing.assert_array_equal(idx, np.pad(order, (0, cap - order.size), mode="edge"))
+    np.testing.assert_array_equal(idx[valid], order[keep])
+    assert np.all((idx >= 0) & (idx < n))
     assert np.all(prob[~valid] == 0.0)
     np.testing.assert_allclose(prob[valid], top[keep], rtol=1e-5)
     np.testing.assert_allclose(pruned, max(1.0 - top[keep].sum(), 0.0), atol=1e-5)

@@ -286,6 +286,11 @@ def predict(model: IntentModel, log_post, window, horizon: int = 24, eps: float 
     return predict_branches(model, log_post, window, horizon, eps, max_branches).dense(fut)
 
 
+PRUNE_MARGIN = 1e-3
+"""Slack (nats) below log(eps) under which a state cannot be kept: far above the float32 rounding
+of exp(log p) >= eps at the posteriors' magnitudes (about 1e-6)."""
+
+
 def select_branches(log_post, eps: float = 1e-4, max_branches: int = 32):
     """The surviving discrete states of one agent (the pruning step of :func:`predict`).
 
@@ -293,10 +298,18 @@ def select_branches(log_post, eps: float = 1e-4, max_branches: int = 32):
     pruned_mass ()). The top-S states by probability (lax.top_k, decreasing) with
     prob >= eps survive, and always the most likely one; padding repeats the last index with
     prob 0. pruned_mass is the total posterior mass minus the kept mass (clipped at 0).
+
+    States that cannot survive (below ``eps`` by more than float32 rounding, never the most
+    likely one) enter the top-k as -inf: the kept states and their order are the same, only the
+    indices of non-kept slots (prob 0, ``valid`` False) may differ. It makes XLA's CPU top-k, a
+    partial sort that updates its heap for every competing state, about 1.6x faster on the
+    lane-change posteriors (README, *Benchmarks*).
     """
     num_states = log_post.size
     k = min(max_branches, num_states)
-    top_log, idx = jax.lax.top_k(log_post.reshape(num_states), k)
+    flat = log_post.reshape(num_states)
+    floor = jnp.minimum(jnp.log(jnp.asarray(eps, flat.dtype)) - PRUNE_MARGIN, jnp.max(flat))
+    top_log, idx = jax.lax.top_k(jnp.where(flat < floor, -jnp.inf, flat), k)
     top = jnp.exp(top_log)
     keep = (top >= eps) | (jnp.arange(k) == 0)
     kept = jnp.where(keep, top, 0.0)
