@@ -51,8 +51,8 @@ def main():
     scenario = Scenario(profile.profile_config(base, args.agents, 1))
     states = profile.representative_states(scenario, args.states)
     for horizon in (int(h) for h in args.horizons.split(",")):
-        case = profile.planning_case(profile.profile_config(base, args.agents, horizon), model, scenario,
-                                     args.distribution)
+        cfg = profile.profile_config(base, args.agents, horizon)
+        case = profile.planning_case(cfg, profile.at_horizon(base, model, cfg), scenario, args.distribution)
         t0 = time.perf_counter()
         jax.block_until_ready(case.build(states[0], case.predict(states[0].history[1:]), case.draws))
         compile_s = time.perf_counter() - t0

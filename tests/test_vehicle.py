@@ -7,6 +7,7 @@ of ``risk.tables`` computed from it in float64; the references below use the bra
 directly (joint enumeration over the agents' branches), never the tables' layout.
 """
 
+import dataclasses
 import itertools
 import math
 
@@ -20,8 +21,10 @@ from jaxrisk.intent.filter import filter_step, uniform_log_prior
 from jaxrisk.intent.from_config import fit_library, horizon_periods, intent_model
 from jaxrisk.intent.predict import future_tables, predict_branches
 from jaxrisk.cli import build_parser
+from jaxrisk.config import replace
 from jaxrisk.experiments.figures import plot_profile
-from jaxrisk.experiments.profile import profile_config
+from jaxrisk.experiments.profile import (at_horizon, fit_intent_model, planning_case, profile_cell, profile_config,
+                                        representative_states)
 from jaxrisk.planner.problem import evaluate_policy
 from jaxrisk.planner.rao_star import rao_star
 from jaxrisk.planner.registry import solve
@@ -321,6 +324,28 @@ def test_terminal_outcome_sums_change_no_search(n, H, seed, epsilon, delta):
     assert fast.pruned_mass == slow.pruned_mass
 
 
+@settings(max_examples=10, deadline=None)
+@given(st.integers(1, 3), st.integers(1, 3), st.integers(0, 2**31 - 1), st.sampled_from([0.0, 1e-3]))
+def test_problems_built_for_many_trials_are_the_single_trial_ones(n, H, seed, epsilon):
+    """``VehicleProblem.for_trials`` on stacked tables gives, row by row, the searches of
+    ``VehicleProblem`` on each row alone, bit for bit; a bad row is named."""
+    rng = np.random.default_rng(seed)
+    rows = [BranchModel(rng, n, len(COSTS), 3, H).tables() for _ in range(3)]
+    stacked = jax.tree.map(lambda *x: np.stack([np.asarray(a) for a in x]), *rows)
+    kwargs = dict(action_costs=COSTS, decision_s=DECISION_S, goal_s=60.0, max_speed=V_MAX, num_maneuvers=3,
+                  epsilon=epsilon)
+    many = VehicleProblem.for_trials(stacked, 3, **kwargs)
+    for table, problem in zip(rows, many):
+        a, b = rao_star(VehicleProblem(table, **kwargs), 0.05), rao_star(problem, 0.05)
+        assert (a.feasible, a.action, a.policy, a.cost, a.exec_risk, a.nodes_expanded, a.node_evaluations) == \
+            (b.feasible, b.action, b.policy, b.cost, b.exec_risk, b.nodes_expanded, b.node_evaluations)
+    risk = stacked.risk
+    bad = stacked.replace(risk=risk.replace(step_risk=risk.step_risk.copy()))
+    bad.risk.step_risk[1].flat[0] = np.nan
+    with pytest.raises(ValueError, match=r"NaN or inf .*\(trial 1\)"):
+        VehicleProblem.for_trials(bad, 3, **kwargs)
+
+
 def test_invalid_tables_are_rejected():
     m = BranchModel(np.random.default_rng(1), 1, 2, 2, 2)
     t = m.tables()
@@ -389,6 +414,26 @@ def test_profile_config_extends_agents_and_prediction(lane_change_cfg):
     assert profile_config(base, 1, 2).intent.horizon_s == base.intent.horizon_s  # already long enough
     state = jax.jit(Scenario(cfg).reset)(jax.random.key(0))
     assert state.mask.tolist() == [True] * 6
+
+
+def test_profile_refits_the_along_road_model_for_a_longer_prediction(lane_change_cfg):
+    """At H = 3 the prediction runs 36 steps, past the shipped 24-step along-road model: the
+    profile's model for that cell is refitted that far (gain and spread per step ahead), and the
+    cell plans; a cell whose prediction is the base's keeps the base's model."""
+    base = lane_change_cfg
+    base = replace(base, experiment=dataclasses.replace(base.experiment, demos_per_maneuver=4),
+                   mismatch=dataclasses.replace(base.mismatch, enabled=False))
+    model = fit_intent_model(base, demos_per_maneuver=4)
+    assert model.speed is not None and model.speed.gain is not None  # the shipped fitted linear model
+    assert at_horizon(base, model, profile_config(base, 3, 2)) is model
+    cfg = profile_config(base, 1, 3)
+    longer = at_horizon(base, model, cfg)
+    h = horizon_periods(cfg)
+    assert h > horizon_periods(base)
+    assert longer.speed.along_var.shape[-1] == h and longer.speed.gain.shape[-1] == h
+    scenario = Scenario(profile_config(base, 1, 1))
+    record = profile_cell(planning_case(cfg, longer, scenario), representative_states(scenario, 2), budget_s=60.0)
+    assert record.status == "ok" and record.repeats == 2
 
 
 def test_plot_and_cli(tmp_path):

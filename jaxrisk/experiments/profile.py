@@ -51,7 +51,7 @@ import numpy as np
 
 from ..config import ScenarioConfig, load_config, replace
 from ..intent.filter import uniform_log_prior
-from ..intent.from_config import fit_library, intent_model
+from ..intent.from_config import fit_library, fit_speed, horizon_periods, intent_model
 from ..intent.perception import RecognizerSettings, futures, perceive
 from ..risk.tables import estimator_nodes
 from ..world.demos import generate_demonstrations
@@ -284,6 +284,18 @@ def fit_intent_model(base: ScenarioConfig, demos_per_maneuver: int = DEFAULT_DEM
     return intent_model(base, fit_library(base, demos))
 
 
+def at_horizon(base: ScenarioConfig, model, cfg: ScenarioConfig):
+    """``model`` (``fit_intent_model(base)``) for ``cfg``, a :func:`profile_config` of ``base``: the
+    same model, except that an along-road model (``intent.longitudinal`` observed_speed,
+    fitted_linear or traffic), whose gain and spread are fitted per step ahead, is refitted for
+    the longer prediction ``cfg`` needs (H >= 3), on ``base``'s demonstration drivers continued
+    that far. Cells whose prediction is the base's keep the base's model."""
+    if model.speed is None or model.speed.along_var.shape[1] == horizon_periods(cfg):
+        return model
+    longer = replace(base, intent=dataclasses.replace(base.intent, horizon_s=cfg.intent.horizon_s))
+    return model.replace(speed=fit_speed(longer, model.lib))
+
+
 def run_profile(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats: int = 10, budget_s: float = 60.0,
                 out_dir=None, *, config=DEFAULT_CONFIG, planner: str = "rao_star",
                 demos_per_maneuver: int = DEFAULT_DEMOS_PER_MANEUVER, max_nodes: int = DEFAULT_MAX_NODES,
@@ -300,6 +312,7 @@ def run_profile(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats: int = 10
         raise ValueError(f"repeats must be >= 1 and budget_s > 0, got {repeats}, {budget_s}")
     base = config if isinstance(config, ScenarioConfig) else load_config(config)
     model = fit_intent_model(base, demos_per_maneuver)
+    by_horizon = {}  # the along-road model's refit depends on the prediction horizon only
     records = []
     for n in agents:
         # The world and its states depend on the agents only; each horizon compiles its own
@@ -307,7 +320,10 @@ def run_profile(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats: int = 10
         scenario = Scenario(profile_config(base, n, 1))
         states = representative_states(scenario, repeats)
         for horizon in horizons:
-            case = planning_case(profile_config(base, n, horizon), model, scenario, distribution)
+            cfg = profile_config(base, n, horizon)
+            if horizon not in by_horizon:
+                by_horizon[horizon] = at_horizon(base, model, cfg)
+            case = planning_case(cfg, by_horizon[horizon], scenario, distribution)
             record = profile_cell(case, states, budget_s, solver=planner, max_nodes=max_nodes)
             record = dataclasses.replace(record, budget_s=budget_s, machine=machine())
             records.append(record)
