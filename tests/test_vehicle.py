@@ -324,28 +324,6 @@ def test_terminal_outcome_sums_change_no_search(n, H, seed, epsilon, delta):
     assert fast.pruned_mass == slow.pruned_mass
 
 
-@settings(max_examples=10, deadline=None)
-@given(st.integers(1, 3), st.integers(1, 3), st.integers(0, 2**31 - 1), st.sampled_from([0.0, 1e-3]))
-def test_problems_built_for_many_trials_are_the_single_trial_ones(n, H, seed, epsilon):
-    """``VehicleProblem.for_trials`` on stacked tables gives, row by row, the searches of
-    ``VehicleProblem`` on each row alone, bit for bit; a bad row is named."""
-    rng = np.random.default_rng(seed)
-    rows = [BranchModel(rng, n, len(COSTS), 3, H).tables() for _ in range(3)]
-    stacked = jax.tree.map(lambda *x: np.stack([np.asarray(a) for a in x]), *rows)
-    kwargs = dict(action_costs=COSTS, decision_s=DECISION_S, goal_s=60.0, max_speed=V_MAX, num_maneuvers=3,
-                  epsilon=epsilon)
-    many = VehicleProblem.for_trials(stacked, 3, **kwargs)
-    for table, problem in zip(rows, many):
-        a, b = rao_star(VehicleProblem(table, **kwargs), 0.05), rao_star(problem, 0.05)
-        assert (a.feasible, a.action, a.policy, a.cost, a.exec_risk, a.nodes_expanded, a.node_evaluations) == \
-            (b.feasible, b.action, b.policy, b.cost, b.exec_risk, b.nodes_expanded, b.node_evaluations)
-    risk = stacked.risk
-    bad = stacked.replace(risk=risk.replace(step_risk=risk.step_risk.copy()))
-    bad.risk.step_risk[1].flat[0] = np.nan
-    with pytest.raises(ValueError, match=r"NaN or inf .*\(trial 1\)"):
-        VehicleProblem.for_trials(bad, 3, **kwargs)
-
-
 def test_invalid_tables_are_rejected():
     m = BranchModel(np.random.default_rng(1), 1, 2, 2, 2)
     t = m.tables()

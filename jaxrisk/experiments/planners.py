@@ -31,9 +31,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol, runtime_checkable
 
+import jax
 
 from ..planner.registry import solve
-from ..planner.vehicle import PlanningTables, VehicleProblem, gc_paused
+from ..planner.vehicle import PlanningTables, VehicleProblem
 
 BUILTIN = ("ours", "ours_exact", "oracle", "conservative", "risky", "acceleration_based")
 TRUE_MANEUVERS = "true_maneuvers"
@@ -87,15 +88,13 @@ class Planner(Protocol):
 
 def solve_piece(tables: PlanningTables, count: int, job: SearchJob) -> list[PlanOutcome]:
     """Search rows 0..count-1 of a piece with the job's solver. Module-level, so worker
-    processes can run it. Python's cyclic garbage collector is paused for the piece
-    (``vehicle.gc_paused``): the problems' lookup lists and the search trees are many small
-    objects that would trigger full collections mid-search; what they leave is collected after."""
+    processes can run it."""
     out = []
-    with gc_paused():
-        for problem in VehicleProblem.for_trials(tables, count, **job.problem_args):
-            res = solve(problem, job.risk_bound, job.solver, **job.options)
-            out.append(PlanOutcome(res.feasible and res.action is not None, res.action, res.exec_risk,
-                                   res.wall_time_s * 1e3, res.nodes_expanded, problem.pruned_mass))
+    for r in range(count):
+        problem = VehicleProblem(jax.tree.map(lambda x: x[r], tables), **job.problem_args)
+        res = solve(problem, job.risk_bound, job.solver, **job.options)
+        out.append(PlanOutcome(res.feasible and res.action is not None, res.action, res.exec_risk,
+                               res.wall_time_s * 1e3, res.nodes_expanded, problem.pruned_mass))
     return out
 
 

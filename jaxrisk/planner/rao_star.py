@@ -49,7 +49,7 @@ class _Node:
 class _Edge:
     """One action (AND node) of an expanded belief node."""
 
-    __slots__ = ("parent", "index", "action", "cost", "missing", "probs", "children", "leaf_sums", "sums")
+    __slots__ = ("parent", "index", "action", "cost", "missing", "probs", "children", "leaf_sums")
 
     def __init__(self, parent, index, action, cost, missing, probs):
         self.parent = parent
@@ -62,33 +62,22 @@ class _Edge:
         # (sum_i p_i r(b_i), sum_i p_i h(b_i)) when every child is terminal: those never change,
         # so the edge keeps their sums and no child nodes (see _RaoStar._expand).
         self.leaf_sums = None
-        # ``_edge_sums`` of the children as they are now; _STALE once a child has been backed up.
-        self.sums = _STALE
-
-
-_STALE = object()
 
 
 def _edge_sums(edge):
     """(sum_i p_i er(b_i), sum_i p_i V(b_i)) over an edge's children, or None when one is dead.
 
-    One pass over the children (the search's inner loop), kept until a child is backed up again
-    (``_RaoStar._backup`` marks its parent edge stale), so a backup of a node re-sums only the
-    edge whose child changed; the sums run left to right from 0, as sum() would, so they equal
-    ``leaf_sums`` formed at expansion for all-terminal edges."""
+    One pass over the children (the search's inner loop); the sums run left to right from 0, as
+    sum() would, so they equal ``leaf_sums`` formed at expansion for all-terminal edges."""
     if edge.leaf_sums is not None:
         return edge.leaf_sums
-    if edge.sums is not _STALE:
-        return edge.sums
     weighted = value = 0.0
-    edge.sums = None
     for p, c in zip(edge.probs, edge.children):
         if c.dead:
             return None
         weighted += p * c.er
         value += p * c.value
-    edge.sums = (weighted, value)
-    return edge.sums
+    return weighted, value
 
 
 class _RaoStar:
@@ -207,8 +196,6 @@ class _RaoStar:
 
     def _backup(self, node, bound):
         """Bellman backup over the actions that meet ``bound``."""
-        if node.parent_edge is not None:
-            node.parent_edge.sums = _STALE  # this node's value and risk may change below
         best, best_key = None, None
         for edge in node.edges:
             sums = _edge_sums(edge)

@@ -104,77 +104,13 @@ def make_planning_tables(scenario: Scenario, horizon: int, clocks: int, batched:
     return jax.jit(build_batch if batched else build)
 
 
-class _SearchArrays:
-    """What ``VehicleProblem`` reads, for the first ``count`` rows of tables with a leading trial
-    axis: validated, in float64, the per-node tables as nested Python lists per row (a list
-    indexes single entries far faster than a NumPy array; the values are the same)."""
-
-    def __init__(self, tables: PlanningTables, count: int, *, action_costs, decision_s: float, goal_s: float,
-                 max_speed: float, num_maneuvers: int, epsilon: float):
-        r = tables.risk
-        step_risk = np.asarray(r.step_risk, np.float64)[:count]
-        surv = np.asarray(r.prefix_surv_prob, np.float64)[:count]
-        self.n, self.P, self.H, codes = step_risk.shape[1:]
-        self.A, self.M = len(action_costs), int(num_maneuvers)
-        ego_s = np.asarray(tables.ego_s, np.float64)[:count]
-        ego_s0 = np.asarray(tables.ego_s0, np.float64)[:count]
-        valid = np.asarray(tables.valid_actions, bool)[:count]
-        if self.A ** self.H != self.P or self.M ** self.H != codes or surv.shape != step_risk.shape:
-            raise ValueError(f"tables of shape {step_risk.shape[1:]} do not match A={self.A} actions and "
-                             f"M={self.M} maneuvers at H={self.H}, or prefix_surv_prob is {surv.shape[1:]}")
-        if ego_s.shape[1:] != (self.P, self.H) or valid.shape[1:] != (self.A,):
-            raise ValueError(f"ego_s {ego_s.shape[1:]} must be (P, H) = {(self.P, self.H)} and valid_actions "
-                             f"{valid.shape[1:]} must be (A,) = {(self.A,)}")
-        rows = lambda x: x.reshape(x.shape[0], -1)
-        finite = (np.isfinite(rows(step_risk)).all(1) & np.isfinite(rows(surv)).all(1)
-                  & np.isfinite(rows(ego_s)).all(1) & np.isfinite(ego_s0))
-        in_range = ~((rows(step_risk) < 0) | (rows(step_risk) > 1)).any(1) & ~(rows(surv) < 0).any(1)
-        if not finite.all():
-            raise ValueError(f"planning tables contain NaN or inf (step_risk, prefix_surv_prob or ego_s)"
-                             f"{_trial_of(finite, count)}")
-        if not in_range.all():
-            raise ValueError(f"step_risk must lie in [0, 1] and prefix_surv_prob be >= 0{_trial_of(in_range, count)}")
-        if not 0.0 <= epsilon < 1.0:
-            raise ValueError(f"epsilon must be in [0, 1), got {epsilon}")
-        if decision_s <= 0 or max_speed <= 0 or min(action_costs) <= 0:
-            raise ValueError("decision_s, max_speed and every action cost must be > 0")
-
-        self.epsilon = float(epsilon)
-        self.costs = tuple(float(c) * decision_s for c in action_costs)
-        self.decision_s = float(decision_s)
-        self.min_rate = float(min(action_costs))
-        self.goal_s, self.v_max = float(goal_s), float(max_speed)
-        self.ego_s0 = ego_s0.tolist()
-        self.root_actions = [tuple(a for a in range(self.A) if ok[a]) for ok in valid.tolist()]
-        self.prediction_pruned_mass = np.asarray(r.pruned_mass, np.float64)[:count]
-        self.bad_input = np.asarray(r.bad_input, bool)[:count]
-        self.cond, self.safe = [], []
-        for d in range(self.H):
-            seqs = slice(None, None, self.A ** (self.H - 1 - d))
-            shape = (count, self.n, self.A ** (d + 1), self.M ** d, self.M)
-            w = surv[:, :, seqs, d, : self.M ** (d + 1)].reshape(shape)
-            total = w.sum(axis=-1, keepdims=True)
-            self.cond.append(np.divide(w, total, out=np.zeros_like(w), where=total > 0).tolist())
-            self.safe.append((1.0 - step_risk[:, :, seqs, d, : self.M ** (d + 1)].reshape(shape)).tolist())
-        self.heuristic = []
-        for d in range(self.H + 1):
-            s = ego_s0[:, None] if d == 0 else ego_s[:, :: self.A ** (self.H - d), d - 1]
-            to_go = np.maximum(0.0, self.goal_s - s) / self.v_max
-            self.heuristic.append((self.min_rate * np.maximum((self.H - d) * self.decision_s, to_go)).tolist())
-
-
-def _trial_of(ok, count: int) -> str:
-    return "" if count == 1 else f" (trial {int(np.flatnonzero(~ok)[0])})"
-
-
 class VehicleProblem:
     """``search.CCProblem`` over one trial's host-side ``PlanningTables`` (numpy arrays).
 
     Nodes are ``(d, e, g)`` (module docstring) with ``g`` a tuple of n ints. Construction turns
     the tables, per decision step d and ego prefix of length d+1, into each agent's
     survival-conditioned child probabilities and no-near-collision factors (float64, one
-    vectorised pass, over a whole piece of trials with ``for_trials``); the per-node methods then
-    only look up and multiply Python floats:
+    vectorised pass); the per-node methods then only look up and multiply Python floats:
     per-agent child lists are cached, partial joint products below ``epsilon`` are dropped
     agent by agent (a product of probabilities <= 1 never grows back), and each child's node
     risk is computed with its probability and cached.
@@ -188,39 +124,58 @@ class VehicleProblem:
 
     def __init__(self, tables: PlanningTables, *, action_costs, decision_s: float, goal_s: float,
                  max_speed: float, num_maneuvers: int, epsilon: float):
-        one = jax.tree.map(lambda x: np.asarray(x)[None], tables)
-        self._take(_SearchArrays(one, 1, action_costs=action_costs, decision_s=decision_s, goal_s=goal_s,
-                                 max_speed=max_speed, num_maneuvers=num_maneuvers, epsilon=epsilon), 0)
+        r = tables.risk
+        step_risk = np.asarray(r.step_risk, np.float64)
+        surv = np.asarray(r.prefix_surv_prob, np.float64)
+        self.n, self.P, self.H, codes = step_risk.shape
+        self.A, self.M = len(action_costs), int(num_maneuvers)
+        ego_s = np.asarray(tables.ego_s, np.float64)
+        valid = np.asarray(tables.valid_actions, bool)
+        if self.A ** self.H != self.P or self.M ** self.H != codes or surv.shape != step_risk.shape:
+            raise ValueError(f"tables of shape {step_risk.shape} do not match A={self.A} actions and "
+                             f"M={self.M} maneuvers at H={self.H}, or prefix_surv_prob is {surv.shape}")
+        if ego_s.shape != (self.P, self.H) or valid.shape != (self.A,):
+            raise ValueError(f"ego_s {ego_s.shape} must be (P, H) = {(self.P, self.H)} and valid_actions "
+                             f"{valid.shape} must be (A,) = {(self.A,)}")
+        if not (np.all(np.isfinite(step_risk)) and np.all(np.isfinite(surv)) and np.all(np.isfinite(ego_s))
+                and np.isfinite(float(tables.ego_s0))):
+            raise ValueError("planning tables contain NaN or inf (step_risk, prefix_surv_prob or ego_s)")
+        if np.any((step_risk < 0) | (step_risk > 1)) or np.any(surv < 0):
+            raise ValueError("step_risk must lie in [0, 1] and prefix_surv_prob be >= 0")
+        if not 0.0 <= epsilon < 1.0:
+            raise ValueError(f"epsilon must be in [0, 1), got {epsilon}")
+        if decision_s <= 0 or max_speed <= 0 or min(action_costs) <= 0:
+            raise ValueError("decision_s, max_speed and every action cost must be > 0")
 
-    @classmethod
-    def for_trials(cls, tables: PlanningTables, count: int, **problem_args) -> list[VehicleProblem]:
-        """The problems of rows 0..count-1 of ``tables`` (a leading trial axis, numpy arrays):
-        the same problems as ``cls(row, **problem_args)``, their arrays computed for all rows at
-        once (NumPy's per-call cost dominates on one trial's small arrays)."""
-        arrays = _SearchArrays(tables, count, **problem_args)
-        problems = []
-        for r in range(count):
-            problem = cls.__new__(cls)
-            problem._take(arrays, r)
-            problems.append(problem)
-        return problems
-
-    def _take(self, a: _SearchArrays, r: int):
-        self.n, self.P, self.H, self.A, self.M = a.n, a.P, a.H, a.A, a.M
-        self.epsilon, self.costs, self.decision_s, self.min_rate = a.epsilon, a.costs, a.decision_s, a.min_rate
-        self.goal_s, self.v_max = a.goal_s, a.v_max
-        self.ego_s0 = a.ego_s0[r]
+        self.epsilon = float(epsilon)
+        self.costs = tuple(float(c) * decision_s for c in action_costs)
+        self.decision_s = float(decision_s)
+        self.min_rate = float(min(action_costs))
+        self.goal_s, self.v_max = float(goal_s), float(max_speed)
+        self.ego_s0 = float(tables.ego_s0)
         self.root = (0, 0, (0,) * self.n)
-        self._root_actions = a.root_actions[r]
+        self._root_actions = tuple(a for a in range(self.A) if valid[a])
         self._all_actions = tuple(range(self.A))
         self.pruned_mass = 0.0
-        self.prediction_pruned_mass = a.prediction_pruned_mass[r]
-        self.bad_input = a.bad_input[r]
-        # Per step d, nested lists indexed [j][q][g][k] by agent, ego prefix q of length d+1 (its
-        # first full sequence is q * A^(H-1-d)), the agent's parent code g at depth d-1 and label k.
-        self._cond = [c[r] for c in a.cond]
-        self._safe = [c[r] for c in a.safe]
-        self._heuristic = [h[r] for h in a.heuristic]  # per node depth d and ego prefix e (A^d of them)
+        self.prediction_pruned_mass = np.asarray(r.pruned_mass, np.float64)
+        self.bad_input = np.asarray(r.bad_input, bool)
+
+        # Per step d, indexed by the ego prefix q of length d+1 (its first full sequence is
+        # q * A^(H-1-d)) and the agent's parent code g at depth d-1: arrays (n, A^(d+1), M^d, M).
+        self._cond, self._safe = [], []
+        for d in range(self.H):
+            rows = slice(None, None, self.A ** (self.H - 1 - d))
+            shape = (self.n, self.A ** (d + 1), self.M ** d, self.M)
+            w = surv[:, rows, d, : self.M ** (d + 1)].reshape(shape)
+            total = w.sum(axis=-1, keepdims=True)
+            self._cond.append(np.divide(w, total, out=np.zeros_like(w), where=total > 0))
+            self._safe.append(1.0 - step_risk[:, rows, d, : self.M ** (d + 1)].reshape(shape))
+        # Heuristic per node depth d and ego prefix e (A^d of them).
+        self._heuristic = []
+        for d in range(self.H + 1):
+            s = np.array([self.ego_s0]) if d == 0 else ego_s[:: self.A ** (self.H - d), d - 1]
+            to_go = np.maximum(0.0, self.goal_s - s) / self.v_max
+            self._heuristic.append((self.min_rate * np.maximum((self.H - d) * self.decision_s, to_go)).tolist())
         self._children = {}
         self._risk = {}
 
@@ -236,8 +191,8 @@ class VehicleProblem:
         key = (d, q, j, g)
         kids = self._children.get(key)
         if kids is None:
-            cond = self._cond[d][j][q][g]
-            safe = self._safe[d][j][q][g]
+            cond = self._cond[d][j, q, g].tolist()
+            safe = self._safe[d][j, q, g].tolist()
             base = g * self.M
             kids = [(base + k, cond[k], safe[k]) for k in range(self.M) if cond[k] > 0.0]
             self._children[key] = kids
@@ -306,8 +261,8 @@ class VehicleProblem:
         q, safe = e, 1.0  # e is the ego prefix of length d, the q of step d - 1
         for j in range(self.n):
             parent, k = divmod(g[j], self.M)
-            safe *= self._safe[d - 1][j][q][parent][k]
-        return 1.0 - safe
+            safe *= self._safe[d - 1][j, q, parent, k]
+        return 1.0 - float(safe)
 
     def heuristic(self, node):
         return self._heuristic[node[0]][node[1]]
