@@ -299,11 +299,15 @@ def _cmd_refine(args) -> int:
                                 i.longitudinal == Longitudinal.TRAFFIC, lib)
         train, val = every.of_demos(train_idx), every.of_demos(val_idx)
     else:
-        train, val = (make_windows(demos.subset(idx), w, h, args.stride) for idx in (train_idx, val_idx))
-        if args.tracks and i.longitudinal == Longitudinal.TRAFFIC:
+        scene = args.tracks and i.longitudinal == Longitudinal.TRAFFIC
+
+        def cut(idx):
+            part = demos.subset(idx)
+            windows = make_windows(part, w, h, args.stride)
             # The other vehicles around a track: every track of the file (the scene column, its clock).
-            train, val = (with_track_traffic(lib, read, demos.subset(idx), win)
-                          for idx, win in ((train_idx, train), (val_idx, val)))
+            return with_track_traffic(lib, read, part, windows) if scene else windows
+
+        train, val = cut(train_idx), cut(val_idx)
     try:
         if Longitudinal(i.longitudinal).speed_model:
             speed = fit_speed_windows(cfg, lib, train)

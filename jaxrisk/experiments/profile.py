@@ -312,7 +312,8 @@ def run_profile(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats: int = 10
         raise ValueError(f"repeats must be >= 1 and budget_s > 0, got {repeats}, {budget_s}")
     base = config if isinstance(config, ScenarioConfig) else load_config(config)
     model = fit_intent_model(base, demos_per_maneuver)
-    by_horizon = {}  # the along-road model's refit depends on the prediction horizon only
+    # The along-road model's refit depends on the prediction horizon only, not on the agents.
+    by_horizon = {h: at_horizon(base, model, profile_config(base, 1, h)) for h in horizons}
     records = []
     for n in agents:
         # The world and its states depend on the agents only; each horizon compiles its own
@@ -320,10 +321,7 @@ def run_profile(agents=(1, 2, 3, 4, 5), horizons=(1, 2, 3, 4), repeats: int = 10
         scenario = Scenario(profile_config(base, n, 1))
         states = representative_states(scenario, repeats)
         for horizon in horizons:
-            cfg = profile_config(base, n, horizon)
-            if horizon not in by_horizon:
-                by_horizon[horizon] = at_horizon(base, model, cfg)
-            case = planning_case(cfg, by_horizon[horizon], scenario, distribution)
+            case = planning_case(profile_config(base, n, horizon), by_horizon[horizon], scenario, distribution)
             record = profile_cell(case, states, budget_s, solver=planner, max_nodes=max_nodes)
             record = dataclasses.replace(record, budget_s=budget_s, machine=machine())
             records.append(record)
