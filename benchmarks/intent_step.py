@@ -14,14 +14,27 @@ the parameters). ``--configs`` also times the closed
 loop's own perception kernel (``ClosedLoop.perceive``: filter, mismatch scores and
 response, prediction) on shipped scenarios, with their fitted tubes, on the windows of trials
 driven 25 steps with the fallback action.
+
+Each step is timed twice: on one device (XLA runs such a call on one core) and split over
+``--host-devices`` N host CPU devices (default: the number of cores), the closed loop's own way
+of spreading its kernels over devices (``experiments.sharding.trial_parallel``: each device runs
+the one-device program on its share of the trials, so the outputs are the same, checked here).
     python benchmarks/intent_step.py [--json PATH] [--scheme window|recursive|paper]
-        [--configs lane_change,left_turn]
+        [--configs lane_change,left_turn] [--host-devices N]
 """
 
 import argparse
+import os
 import time
 
-import jax
+# The CPU is split into host devices when JAX starts, so the flag is set before anything runs.
+_pre = argparse.ArgumentParser(add_help=False)
+_pre.add_argument("--host-devices", type=int, default=os.cpu_count() or 1)
+HOST_DEVICES = max(1, _pre.parse_known_args()[0].host_devices)
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                           f" --xla_force_host_platform_device_count={HOST_DEVICES}").strip()
+
+import jax  # noqa: E402
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,6 +42,7 @@ from common import machine, time_call, write_json
 from jaxrisk.config import load_config
 from jaxrisk.experiments.loop import ClosedLoop
 from jaxrisk.experiments.planners import PlannerSpec
+from jaxrisk.experiments.sharding import trial_mesh, trial_parallel
 from jaxrisk.experiments.sweep import trial_keys
 from jaxrisk.intent import filter as flt
 from jaxrisk.intent import longitudinal as lo
@@ -46,11 +60,12 @@ TUBE_LENGTH = 56
 DRIVEN_STEPS = 25
 
 
-def closed_loop_perceive(config: str, trials: int, repeats: int) -> dict:
-    """Compile and median run time of a scenario's closed-loop perception call for ``trials``."""
+def closed_loop_perceive(config: str, trials: int, repeats: int, devices) -> dict:
+    """Compile and median run time of a scenario's closed-loop perception call for ``trials``,
+    its trial axis split over ``devices``."""
     cfg = load_config(config)
     loop = ClosedLoop(cfg, intent_model(cfg, library_for(cfg)), PlannerSpec("ours", cfg.planner.risk_bound),
-                      search_workers=0)
+                      search_workers=0, devices=devices)
     k = loop.kernels
     states = k.reset(trial_keys(cfg.experiment.seed, 0, trials))
     log_prior, hold = loop.initial_beliefs(trials)
@@ -76,7 +91,11 @@ def main():
     ap.add_argument("--scheme", default="window", choices=flt.SCHEMES)
     ap.add_argument("--configs", default="", help="comma-separated shipped scenarios whose closed-loop "
                     "perception call is timed too (e.g. lane_change,left_turn)")
+    ap.add_argument("--host-devices", type=int, default=HOST_DEVICES,
+                    help="host CPU devices the split timings use (default: the number of cores)")
     args = ap.parse_args()
+    devices = jax.local_devices()
+    split = trial_parallel(trial_mesh(devices))
 
     pos, lens, man = tubes.synthetic_demonstrations(jax.random.PRNGKey(0), 30)
     lib = tubes.build_library(pos, lens, man, tubes.SYNTHETIC_MANEUVERS, 0.2,
@@ -110,14 +129,16 @@ def main():
         return jax.vmap(traffic_step)(log_prior, windows, traffic)
 
     dense = lambda p, w: pr.recognize(model, p, w, args.scheme, horizon=HORIZON, max_branches=BRANCHES)
-    steps = {name: jax.jit(jax.vmap(jax.vmap(f))) for name, f in (
+    kernels = {name: jax.vmap(jax.vmap(f)) for name, f in (
         ("branches", branches_of(model)), ("dense", dense),
         ("observed_speed", branches_of(cruise_model.replace(speed=fit(False)))),
         ("fitted_linear", branches_of(cruise_model.replace(speed=fit(True)))))}
-    steps["traffic"] = jax.jit(jax.vmap(traffic_trial))
+    kernels["traffic"] = jax.vmap(traffic_trial)
+    steps = {name: jax.jit(f) for name, f in kernels.items()}
+    split_steps = {name: jax.jit(split(f)) for name, f in kernels.items()}
     out = {"machine": machine(), "scheme": args.scheme, "window": WINDOW, "horizon": HORIZON,
            "branches": BRANCHES, "maneuvers": lib.num_maneuvers, "tube_length": TUBE_LENGTH,
-           "agents": AGENTS, "by_trials": {}}
+           "agents": AGENTS, "host_devices": len(devices), "by_trials": {}}
     for trials in (1, 100, 1000):
         # Windows cut from held-out demonstrations at random clocks, one per agent.
         key = jax.random.PRNGKey(trials)
@@ -131,21 +152,30 @@ def main():
         row = out["by_trials"][str(trials)] = {}
         for name, step in steps.items():
             first, median, _ = time_call(step, prior, windows, repeats=args.repeats)
-            row[name] = {"compile_s": first, "median_ms": median * 1e3}
+            split_first, split_median, _ = time_call(split_steps[name], prior, windows, repeats=args.repeats)
+            same = jax.tree.all(jax.tree.map(np.array_equal, step(prior, windows), split_steps[name](prior, windows)))
+            if not same:
+                raise AssertionError(f"{name}: the step split over {len(devices)} devices differs from one device's")
+            row[name] = {"compile_s": first, "median_ms": median * 1e3,
+                         "split_compile_s": split_first, "split_median_ms": split_median * 1e3}
             print(f"B={trials:5d} x {AGENTS} agents, {name:14s}: first call (compile + run) {first:.2f} s, "
-                  f"median run {median * 1e3:.2f} ms")
+                  f"median run {median * 1e3:.2f} ms; split over {len(devices)} devices {split_median * 1e3:.2f} ms")
     big = out["by_trials"]["1000"]
     out.update(compile_s=big["branches"]["compile_s"], median_ms=big["branches"]["median_ms"],
+               split_median_ms=big["branches"]["split_median_ms"],
                dense_median_ms=big["dense"]["median_ms"],
                observed_speed_median_ms=big["observed_speed"]["median_ms"],
                fitted_linear_median_ms=big["fitted_linear"]["median_ms"],
-               traffic_median_ms=big["traffic"]["median_ms"], trials=1000)
+               traffic_median_ms=big["traffic"]["median_ms"],
+               traffic_split_median_ms=big["traffic"]["split_median_ms"], trials=1000)
     out["closed_loop"] = {}
     for config in filter(None, args.configs.split(",")):
-        row = out["closed_loop"][config] = closed_loop_perceive(config, 1000, args.repeats)
+        row = out["closed_loop"][config] = closed_loop_perceive(config, 1000, args.repeats, devices[:1])
+        row["split_median_ms"] = closed_loop_perceive(config, 1000, args.repeats, devices)["median_ms"]
         print(f"B= 1000 x {row['agents']} agents, {config} closed-loop perceive (M = {row['maneuvers']}, "
               f"L = {row['tube_length']}, S = {row['branches']}, mismatch {row['mismatch_response']}): first call "
-              f"{row['compile_s']:.2f} s, median run {row['median_ms']:.2f} ms")
+              f"{row['compile_s']:.2f} s, median run {row['median_ms']:.2f} ms; split over {len(devices)} "
+              f"devices {row['split_median_ms']:.2f} ms")
     print(f"machine: {out['machine']}")
     write_json(args.json, out)
 
