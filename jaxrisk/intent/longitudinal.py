@@ -115,50 +115,63 @@ def follow_deviation(lib: TubeLibrary, follow: CarFollowing, window, traffic: Tr
     """(M, h) (or (h,) for one ``lane_offset`` ()) the law's along-road position t = 1..h steps
     ahead minus the observed-speed line's, for the agent's ``window`` (w, 2) among ``traffic``
     (module docstring)."""
+    # Every maneuver and every other vehicle is its own scalar, not a row of an (M, K) array:
+    # batched, each is then one contiguous (agents,) vector and the integration loop is
+    # elementwise. XLA's CPU code for the (agents, M, K) form did not vectorise (3000 agents:
+    # 8.5 ms against 1.7 ms; the same formulas, equal to float32 rounding, README).
     u, n = _axes(lib, window.dtype)
     x0, y0 = window[-1] @ u, window[-1] @ n
     v0 = observed_speed(lib, window)
-    ahead = traffic.position @ u - x0
-    yk = traffic.position @ n
-    vk = traffic.speed
+    others = range(traffic.position.shape[0])
+    ahead = [traffic.position[k] @ u - x0 for k in others]
+    yk = [traffic.position[k] @ n for k in others]
+    vk = [traffic.speed[k] for k in others]
     f = follow
     root_ab = 2.0 * jnp.sqrt(f.accel * f.decel)
     h = lib.control_period / f.substeps
+    zero = jnp.zeros((), window.dtype)
 
-    def interaction(v, ahead, lane):
+    def interaction(v, gaps, lane):
         """q = (s*/s)^2 of the most constraining vehicle ahead (centre ahead, in a followed lane)."""
-        s_star = f.min_gap + jnp.maximum(0.0, v * f.headway + v * (v - vk) / root_ab)
-        q = (s_star / jnp.maximum(ahead - f.vehicle_length, 0.1)) ** 2
-        return jnp.max(jnp.where(lane & (ahead > 0), q, 0.0), initial=0.0)
+        q = zero
+        for k in others:
+            s_star = f.min_gap + jnp.maximum(0.0, v * f.headway + v * (v - vk[k]) / root_ab)
+            q_k = (s_star / jnp.maximum(gaps[k] - f.vehicle_length, 0.1)) ** 2
+            q = jnp.maximum(q, jnp.where(lane[k] & (gaps[k] > 0), q_k, 0.0))
+        return q
 
     moved = y0 - window[0] @ n
+    offsets = (f.lane_offset.astype(window.dtype) if lane_offset is None
+               else jnp.asarray(lane_offset, window.dtype)[None])
+    lanes, keeps = [], []
+    for m in range(offsets.shape[0]):
+        started = moved * jnp.sign(offsets[m]) > f.move_gate
+        lane = [traffic.valid[k] & ((jnp.abs(yk[k] - y0) < f.half_width)
+                                    | (started & (jnp.abs(yk[k] - (y0 + offsets[m])) < f.half_width)))
+                for k in others]
+        lanes.append(lane)
+        keeps.append(1.0 - jnp.minimum(interaction(v0, ahead, lane), 1.0))
+    free_speed = jnp.maximum(v0, 0.1)
 
-    def one(offset):
-        started = moved * jnp.sign(offset) > f.move_gate
-        lane = traffic.valid & ((jnp.abs(yk - y0) < f.half_width)
-                                | (started & (jnp.abs(yk - (y0 + offset)) < f.half_width)))
-        keep = 1.0 - jnp.minimum(interaction(v0, ahead, lane), 1.0)
-        free_speed = jnp.maximum(v0, 0.1)
-
-        def sub(carry, tau):
-            e, dv = carry                          # offsets from the line x0 + v0 tau, speed v0
+    def sub(carry, tau):
+        out = []
+        for (e, dv), lane, keep in zip(carry, lanes, keeps):   # offsets from the line x0 + v0 tau, speed v0
             v = v0 + dv
-            a = f.accel * (1.0 - keep * (v / free_speed) ** 4 - interaction(v, ahead + (vk - v0) * tau - e, lane))
+            gaps = [ahead[k] + (vk[k] - v0) * tau - e for k in others]
+            a = f.accel * (1.0 - keep * (v / free_speed) ** 4 - interaction(v, gaps, lane))
             a = jnp.clip(a, -f.max_decel, f.accel)
             dv_new = jnp.maximum(dv + a * h, -v0)
-            return (e + 0.5 * (dv + dv_new) * h, dv_new), None
+            out.append((e + 0.5 * (dv + dv_new) * h, dv_new))
+        return tuple(out), None
 
-        def period(carry, t):
-            taus = (t * f.substeps + jnp.arange(f.substeps, dtype=window.dtype)) * h
-            carry, _ = jax.lax.scan(sub, carry, taus)
-            return carry, carry[0]
+    def period(carry, t):
+        taus = (t * f.substeps + jnp.arange(f.substeps, dtype=window.dtype)) * h
+        carry, _ = jax.lax.scan(sub, carry, taus)
+        return carry, jnp.stack([e for e, _ in carry])
 
-        zero = jnp.zeros((), window.dtype)
-        return jax.lax.scan(period, (zero, zero), jnp.arange(horizon, dtype=window.dtype))[1]
-
-    if lane_offset is not None:
-        return one(jnp.asarray(lane_offset, window.dtype))
-    return jax.vmap(one)(f.lane_offset.astype(window.dtype))
+    start = tuple((zero, zero) for _ in lanes)
+    deviation = jax.lax.scan(period, start, jnp.arange(horizon, dtype=window.dtype))[1].T   # (M, h)
+    return deviation if lane_offset is None else deviation[0]
 
 
 def _axes(lib: TubeLibrary, dtype):
