@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
-from .options import Longitudinal, MismatchResponse, Reference, RiskEstimator, ScenarioKind, Scheme, SolverName, TrackFrame, TubeFrame, values
+from .options import (Longitudinal, MismatchResponse, NearCollision, Reference, RiskEstimator, ScenarioKind, Scheme,
+                      SolverName, TrackFrame, TubeFrame, values)
 
 
 class ConfigError(ValueError):
@@ -60,7 +61,8 @@ class WorldConfig:
     control_period_s: float = _positive(0.2, "world step and replanning period (5 Hz)")
     substeps: int = _f(4, 1, 100, doc="integration sub-steps per control period")
     time_limit_s: float = _positive(40.0, "episode time limit")
-    safety_distance_m: float = _positive(3.0, "near collision: centre distance below this")
+    safety_distance_m: float = _positive(3.0, "near collision (near_collision = 'disk'): centre distance below this")
+    near_collision: NearCollision = NearCollision.DISK
     vehicle_length_m: float = _positive(4.5)
     vehicle_width_m: float = _positive(1.8)
     max_speed_mps: float = _positive(20.0)
@@ -68,6 +70,14 @@ class WorldConfig:
     max_decel_mps2: float = _positive(7.0)
     max_lateral_speed_mps: float = _positive(1.5)
     lane_width_m: float = _positive(3.5)
+
+    @property
+    def safety_axes_m(self) -> tuple[float, float]:
+        """(along, across) semi-axes of the near-collision region of the relative centre
+        position, in the road frame (``NearCollision``): equal for the disk."""
+        if self.near_collision == NearCollision.OUTLINE:
+            return (math.sqrt(2.0) * self.vehicle_length_m, math.sqrt(2.0) * self.vehicle_width_m)
+        return (self.safety_distance_m, self.safety_distance_m)
 
 
 @dataclass(frozen=True)
@@ -382,6 +392,8 @@ def _validate(cfg: ScenarioConfig) -> None:
     if cfg.kind == ScenarioKind.RECORDED:
         # Recorded data: any maneuver names; nothing is simulated or planned.
         return
+    _require(cfg.world.near_collision == NearCollision.DISK or cfg.kind == ScenarioKind.LANE_CHANGE,
+             f"world.near_collision = 'outline' needs a straight road along x (kind lane_change), not {cfg.kind}")
     e = cfg.ego
     allowed = EGO_ACTION_SETS[cfg.kind]
     _require(e.actions in allowed, f"ego.actions = {list(e.actions)} must be "

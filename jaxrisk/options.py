@@ -25,6 +25,17 @@ class ScenarioKind(Option):
     RECORDED = "recorded"
 
 
+class NearCollision(Option):
+    """What counts as a near collision (``world.near_collision``): the centre distance below
+    ``world.safety_distance_m`` (a disk), or the relative centre position inside the smallest
+    road-aligned ellipse that contains every position at which the outlines of two road-aligned
+    vehicles of the configured size touch (semi-axes sqrt(2) times the vehicle length and width;
+    a straight road along x, kind lane_change)."""
+
+    DISK = "disk"
+    OUTLINE = "outline"
+
+
 class Scheme(Option):
     """Mode-filter schemes (:mod:`jaxrisk.intent.filter`)."""
 

@@ -28,7 +28,7 @@ from jaxrisk.risk.montecarlo import (
     mixture_se,
     standard_normal_draws,
 )
-from jaxrisk.risk.tables import RiskTable, encode_prefix, risk_tables, risk_tables_batched
+from jaxrisk.risk.tables import RiskTable, ellipse_to_disk, encode_prefix, risk_tables, risk_tables_batched
 
 from .conftest import chained_execution_risk
 
@@ -348,8 +348,9 @@ def build(ego, pred, mask, draws, radius=RADIUS):
     )
 
 
-def numpy_tables(ego, pred, mask, draws, radius):
-    """Loop reference of the documented estimator, float64, same draws."""
+def numpy_tables(ego, pred, mask, draws, radius, path_hits=numpy_path_hits):
+    """Loop reference of the documented estimator, float64, same draws; ``path_hits(ego, mean,
+    chol, z, radius)`` the per-draw near-collision test."""
     n, s = pred.prob.shape
     num_seq, codes = ego.shape[0], M**H
     prefix = np.zeros((n, H, codes))
@@ -373,7 +374,7 @@ def numpy_tables(ego, pred, mask, draws, radius):
             for b in range(s):
                 hits = np.stack(
                     [
-                        numpy_path_hits(
+                        path_hits(
                             ego[p, d * C_STEPS : (d + 1) * C_STEPS],
                             np.asarray(pred.mean[j, b, d * C_STEPS : (d + 1) * C_STEPS]),
                             np.asarray(pred.chol[j, b, d * C_STEPS : (d + 1) * C_STEPS]),
@@ -420,6 +421,34 @@ def test_tables_match_loop_reference(seed, mask_second):
     expected_pruned = np.where(mask, np.asarray(pred.pruned_mass), 0.0)
     np.testing.assert_allclose(table.pruned_mass, expected_pruned, atol=FLOAT_TOL)
     assert not np.any(table.bad_input)
+
+
+def test_ellipse_tables_match_direct_ellipse_test():
+    """A near-collision ellipse (semi-axes along x and across y) through ``ellipse_to_disk`` gives
+    the tables of the ellipse test applied to each draw directly (float64 loop reference), and
+    they differ from the disk of radius ``across``: the ellipse reaches further along x."""
+    along, across = 2.6, RADIUS
+    ego = ego_sequences(A, H, C_STEPS)
+    pred = random_prediction(11)
+    mask = np.array([True, True])
+    draws = agent_branch_draws(jax.random.key(11), N_AGENTS, N_BRANCHES, K_TABLE)
+
+    def ellipse_hits(e, m, chol, z, radius):
+        x = np.asarray(m, np.float64)[:, None] + np.einsum("tij,kj->tki", np.asarray(chol, np.float64),
+                                                           np.asarray(z, np.float64))
+        rel = x - np.asarray(e, np.float64)[:, None]
+        return np.any((rel[..., 0] / along) ** 2 + (rel[..., 1] / across) ** 2 < 1.0, axis=0)
+
+    scaled_ego, scaled_pred = ellipse_to_disk(jnp.asarray(ego), pred, along, across)
+    table = build(scaled_ego, scaled_pred, mask, draws, radius=across)
+    _, risk, se, surv = numpy_tables(ego, pred, mask, np.asarray(draws), across, ellipse_hits)
+    np.testing.assert_allclose(table.step_risk, risk, atol=FLOAT_TOL)
+    np.testing.assert_allclose(table.step_risk_se, se, atol=FLOAT_TOL)
+    np.testing.assert_allclose(table.prefix_surv_prob, surv, atol=FLOAT_TOL)
+    disk = build(ego, pred, mask, draws, radius=across)
+    assert float(jnp.sum(table.step_risk)) > float(jnp.sum(disk.step_risk)) + 1.0
+    same_ego, same_pred = ellipse_to_disk(jnp.asarray(ego), pred, across, across)
+    assert same_ego is not None and same_pred is pred   # a disk: inputs unchanged
 
 
 def test_tables_chain_to_total_mixture_risk():

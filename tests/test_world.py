@@ -163,6 +163,26 @@ def test_near_collision_detection(left_turn_cfg):
     assert not bool(sc.step(masked, 0).collided)
 
 
+@pytest.mark.parametrize("rel, near", [((4.0, 1.0), True), ((-4.4, 1.7), True), ((6.0, 0.5), True),
+                                       ((6.5, 0.0), False), ((0.0, 2.7), False), ((4.6, 1.9), False)])
+def test_lane_change_near_collision_covers_touching_outlines(lane_change_cfg, rel, near):
+    """world.near_collision = 'outline': every relative position where the 4.5 x 1.8 m outlines
+    touch is a near collision ((4.0, 1.0) and (-4.4, 1.7) overlap at centre distances of 4.1 and
+    4.7 m, which a 3 m disk missed), and so is a bumper gap of 1.5 m in one lane; passing in the
+    next lane (2.7 m across) and outlines 0.1 m apart both ways are not."""
+    sc = Scenario(lane_change_cfg)
+    state = sc.reset(jax.random.PRNGKey(0))
+    kin = state.kin
+    moved = state.replace(kin=kin.replace(s=kin.s.at[1].set(kin.s[0] + rel[0]), d=kin.d.at[1].set(kin.d[0] + rel[1])))
+    offset = np.asarray(sc.positions(moved))[1] - np.asarray(sc.positions(moved))[0]
+    np.testing.assert_allclose(offset, rel, atol=1e-4)
+    along, across = lane_change_cfg.world.safety_axes_m
+    inside = (rel[0] / along) ** 2 + (rel[1] / across) ** 2 < 1.0
+    assert (float(sc.ego_agent_distance(moved)[0]) < across) == inside == near
+    if rel == (4.0, 1.0):   # far enough inside that the period's motion keeps it there
+        assert bool(sc.step(moved, 0).collided)
+
+
 def test_lane_change_ego_follows_slow_leader(lane_change_cfg):
     sc = Scenario(lane_change_cfg)
     state = sc.reset(jax.random.PRNGKey(1), maneuver=jnp.zeros(3, jnp.int32))  # all agents keep lane

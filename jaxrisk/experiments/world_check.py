@@ -10,8 +10,8 @@
   puts the mean at 5-6 s) and the peak lateral speed ``1.875 |W| / D``.
 - :func:`classify_near_collisions`: what each near collision of a closed-loop row was: the
   nearest agent's position relative to the ego (ahead / beside / behind: its centre more than
-  ``AHEAD_M`` in front of the ego's, within that, or more than that behind; a near collision is
-  a centre distance under 3 m, so the two always overlap along the road), and whether the agent or the ego
+  ``AHEAD_M`` in front of the ego's, within that, or more than that behind; nearest in the world's
+  near-collision metric, ``world.near_collision``), and whether the agent or the ego
   was changing lanes (more than ``CHANGING_M`` off the lane it started in / off a lane centre).
   The world's principle: a started maneuver is visible early enough that an ego that reads it
   (``oracle``) avoids the conflict, while one that ignores intentions (``risky``) does not; its
@@ -123,11 +123,13 @@ def classify_near_collisions(cfg: ScenarioConfig, rec: TrialRecords) -> dict:
     ``"<agent maneuver> <ahead|beside|behind> <agent changing|agent in lane> <ego changing|ego in lane>"``."""
     w = cfg.world.lane_width_m
     names = cfg.agents.maneuvers
+    along, across = cfg.world.safety_axes_m
+    scale = np.array([across / along, 1.0])  # the world's near-collision metric (Scenario.ego_agent_distance)
     kinds = Counter()
     for i in np.flatnonzero(rec.outcome == 1):
         k = int(rec.steps[i])
         pos = rec.positions[i, k]
-        dist = np.where(rec.agent_mask[i], np.linalg.norm(pos[1:] - pos[0], axis=-1), np.inf)
+        dist = np.where(rec.agent_mask[i], np.linalg.norm((pos[1:] - pos[0]) * scale, axis=-1), np.inf)
         j = int(np.argmin(dist))
         dx = pos[1 + j, 0] - pos[0, 0]
         where = "ahead" if dx > AHEAD_M else ("behind" if dx < -AHEAD_M else "beside")

@@ -40,7 +40,7 @@ import numpy as np
 from flax import struct
 
 from ..intent.predict import Branches, FutureTables
-from ..risk.tables import RiskTable, risk_tables
+from ..risk.tables import RiskTable, ellipse_to_disk, risk_tables
 from ..world.scenario import Scenario, WorldState
 from .problem import SearchResult
 from .registry import solve
@@ -81,7 +81,7 @@ def make_planning_tables(scenario: Scenario, horizon: int, clocks: int, batched:
     """
     seqs = jnp.asarray(action_sequences(len(scenario.actions), horizon))
     num_maneuvers = len(scenario.maneuvers)
-    safety = scenario.cfg.world.safety_distance_m
+    along, across = scenario.cfg.world.safety_axes_m
     estimator = scenario.cfg.risk.estimator
 
     def rollouts(state: WorldState):
@@ -89,7 +89,8 @@ def make_planning_tables(scenario: Scenario, horizon: int, clocks: int, batched:
 
     def tables(state: WorldState, branches: Branches, draws, futures: FutureTables, paths, s):
         pred = jax.vmap(lambda b: b.dense(futures))(branches)
-        table = risk_tables(paths, pred, state.mask[1:], draws, safety, num_maneuvers=num_maneuvers,
+        paths, pred = ellipse_to_disk(paths, pred, along, across)   # the world's near-collision region
+        table = risk_tables(paths, pred, state.mask[1:], draws, across, num_maneuvers=num_maneuvers,
                             decision_clocks=clocks, horizon=horizon, estimator=estimator)
         return PlanningTables(risk=table, ego_s=s[:, clocks - 1::clocks], ego_s0=state.kin.s[0],
                               valid_actions=scenario.ego_action_valid(state))

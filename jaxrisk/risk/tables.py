@@ -155,6 +155,18 @@ def _branch_window_hits(ego_paths, mean, chol, z, safety_sq, num_actions, horizo
     )
 
 
+def ellipse_to_disk(ego_paths, pred: Prediction, along: float, across: float):
+    """(ego_paths, pred) in coordinates where the near-collision ellipse of semi-axes ``along``
+    (x) and ``across`` (y) is the disk of radius ``across``: x scaled by across / along. A linear
+    map of a Gaussian path is a Gaussian path (means and Cholesky rows scaled alike), so the tables
+    of the scaled inputs with safety distance ``across`` are the ellipse's risks, with every
+    estimator and the exact block skip. Equal axes return the inputs unchanged."""
+    if along == across:
+        return ego_paths, pred
+    scale = jnp.array([across / along, 1.0], jnp.float32)
+    return ego_paths * scale, pred.replace(mean=pred.mean * scale, chol=pred.chol * scale[:, None])
+
+
 SKIP_BLOCK = 8
 """Branches per skip test: the tables loop over blocks of this many branches of one agent and
 skip a block that no draw can bring near the ego (``far_from_every_path``)."""

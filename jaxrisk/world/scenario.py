@@ -4,11 +4,14 @@ One ``Scenario`` holds the constants of a configuration and exposes pure, jittab
 of a single trial; batch axes (trials) are added with ``jax.vmap``. Vehicle index 0 is the
 ego; indices 1..n are agent slots, padded to ``agents.max_count`` and masked.
 
-Near collision: the centre distance between the ego and an active agent falls below
-``world.safety_distance_m`` at the end of a control period (a centre-distance test, not a
-footprint overlap). The default 3 m is below the lane width, so vehicles passing each other
-in adjacent lanes (or the oncoming agent passing the ego waiting at its stop line) are not
-near collisions, while any rear-end or crossing contact is.
+Near collision (``world.near_collision``), tested at the end of each control period:
+``"disk"``, the centre distance between the ego and an active agent below
+``world.safety_distance_m`` (the left turn's 3 m is below the lane width, so the oncoming agent
+passing the ego waiting at its stop line is not one); ``"outline"`` (the lane change), the
+relative centre position inside the smallest road-aligned ellipse that contains every relative
+position at which the two vehicles' outlines touch, semi-axes sqrt(2) (L, W). A 3 m disk is
+smaller than a 4.5 m vehicle: two vehicles side by side mid-lane-change, or one cutting in a
+metre ahead of the other, overlap at centre distances of 3-4.5 m without it counting.
 """
 
 from __future__ import annotations
@@ -220,9 +223,16 @@ class Scenario:
         return jax.vmap(position)(state.route, state.kin.s, state.kin.d)
 
     def ego_agent_distance(self, state: WorldState):
-        """Centre distances ego-agent, (n,); inactive agents at FAR."""
+        """Ego-agent distances in the near-collision metric, (n,): the centre distance with the
+        offset along the road scaled by across / along (``world.safety_axes_m``), so that a near
+        collision is a distance below the across semi-axis (the plain centre distance for the
+        disk); inactive agents at FAR."""
         p = self.positions(state)
-        dist = jnp.linalg.norm(p[1:] - p[0], axis=-1)
+        along, across = self.cfg.world.safety_axes_m
+        d = p[1:] - p[0]
+        if along != across:
+            d = d * jnp.array([across / along, 1.0], d.dtype)
+        dist = jnp.linalg.norm(d, axis=-1)
         return jnp.where(state.mask[1:], dist, FAR)
 
     # ---------------------------------------------------------------- controls
@@ -383,7 +393,7 @@ class Scenario:
         pos = self.positions(new)
         history = jnp.concatenate([state.history[:, 1:], pos[:, None]], axis=1)
         dist = self.ego_agent_distance(new)
-        collided = state.collided | jnp.any(dist < self.cfg.world.safety_distance_m)
+        collided = state.collided | jnp.any(dist < self.cfg.world.safety_axes_m[1])
         reached = state.reached_goal | ((kin.s[0] >= self.goal_s) & ~collided)
         completion = jnp.where(reached & ~state.reached_goal, new.t, state.completion_time)
         timed_out = (new.step >= self.max_steps) & ~reached & ~collided
