@@ -190,7 +190,7 @@ def test_lane_change_ego_follows_slow_leader(lane_change_cfg):
     for _ in range(150):
         state = step(state, 0)
     assert not bool(state.collided)
-    assert float(state.min_distance) > lane_change_cfg.world.safety_distance_m
+    assert float(state.min_distance) > lane_change_cfg.world.safety_axes_m[1]
 
 
 def test_ego_rollout_matches_world_without_agents(left_turn_cfg):

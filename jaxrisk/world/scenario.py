@@ -50,7 +50,8 @@ class WorldState:
       the vehicles would have had at constant velocity).
     collided, reached_goal, timed_out, done: () bool; done freezes the trial.
     completion_time: () float32, time the goal was reached (-1 before).
-    min_distance: () float32, smallest ego-agent centre distance so far (m).
+    min_distance: () float32, smallest ego-agent distance so far in the near-collision metric
+                  (m; :meth:`Scenario.ego_agent_distance`, the centre distance for the disk).
     """
 
     t: jax.Array
