@@ -510,7 +510,8 @@ def _add_intent_commands(sub) -> None:
     _add_frame(s)
     s.add_argument("--out", required=True, help="directory for intent.json")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--likelihood-cov", default=CovSource.DISPLACEMENT, choices=values(CovSource))
+    s.add_argument("--likelihood-cov", default=None, choices=values(CovSource),
+                   help="the likelihood's covariances (default: the config's intent.likelihood_cov)")
     s.set_defaults(func=_cmd_intent)
 
     # The defaults are those of jaxrisk.experiments.refine_report.FULL (a test keeps them equal).

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
-from .options import (Longitudinal, MismatchResponse, NearCollision, Reference, RiskEstimator, ScenarioKind, Scheme,
+from .options import (CovSource, Longitudinal, MismatchResponse, NearCollision, Reference, RiskEstimator, ScenarioKind, Scheme,
                       SolverName, TrackFrame, TubeFrame, values)
 
 
@@ -155,6 +155,7 @@ class IntentConfig:
     successors: tuple[str, ...] = ("forward", "hold")
     frame: TubeFrame = TubeFrame.START  # "cruise": lane change and recorded only
     longitudinal: Longitudinal = Longitudinal.TUBE  # "observed_speed", "fitted_linear", "traffic": cruise frame; "observed_pace": start frame
+    likelihood_cov: CovSource = CovSource.DISPLACEMENT  # "across": the across-road part only (cruise frame)
     medoid_sample: int = _f(512, 2, 1_000_000, doc="exact medoid up to this many "
                             "demonstrations of a maneuver, else the medoid of a seeded subset")
 
@@ -406,6 +407,8 @@ def _validate(cfg: ScenarioConfig) -> None:
     i = cfg.intent
     _require(i.frame == "start" or cfg.kind == "lane_change",
              f"intent.frame = 'cruise' needs a straight road (kind lane_change or recorded), not {cfg.kind}")
+    _require(i.likelihood_cov != CovSource.ACROSS or i.frame == "cruise",
+             f"intent.likelihood_cov = 'across' needs intent.frame = 'cruise' (a road axis to be across), got {i.frame!r}")
     _require(not Longitudinal(i.longitudinal).speed_model or i.frame == "cruise",
              f"intent.longitudinal = {str(i.longitudinal)!r} needs intent.frame = 'cruise' (a road axis to move "
              f"along), got {i.frame!r}")

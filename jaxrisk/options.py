@@ -93,11 +93,14 @@ class ClassWeight(Option):
 
 
 class CovSource(Option):
-    """Covariances of the likelihood and the prediction: per-window-point displacement
-    covariances, or the paper's per-clock marginals."""
+    """Covariances of the likelihood: per-window-point displacement covariances, the paper's
+    per-clock marginals, or the displacement covariances' across-road component alone (cruise
+    frame: the maneuver is recognised from the tubes' shape across the road, the along-road
+    motion being the along-road model's; :mod:`jaxrisk.intent.likelihood`)."""
 
     DISPLACEMENT = "displacement"
     MARGINAL = "marginal"
+    ACROSS = "across"
 
 
 class ShortRule(Option):

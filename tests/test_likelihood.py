@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.stats import multivariate_normal
+from scipy.stats import multivariate_normal, norm
 
 from jaxrisk.intent import likelihood as lk
 from jaxrisk.intent import tubes
@@ -24,6 +24,13 @@ def lib():
     pos, lens, man = tubes.synthetic_demonstrations(jax.random.PRNGKey(0), 6, t_max=40,
                                                     distance=60.0)
     return tubes.build_library(pos, lens, man, tubes.SYNTHETIC_MANEUVERS, 0.2)
+
+
+@pytest.fixture(scope="module")
+def cruise_lib():
+    pos, lens, man = tubes.synthetic_demonstrations(jax.random.PRNGKey(0), 6, t_max=40,
+                                                    distance=60.0)
+    return tubes.build_library(pos, lens, man, tubes.SYNTHETIC_MANEUVERS, 0.2, cruise_axis=(1.0, 0.0))
 
 
 def scipy_loglik(lib, window, rule, source="displacement"):
@@ -51,7 +58,10 @@ def scipy_loglik(lib, window, rule, source="displacement"):
                     sig = (cov[m, mirror] if source == "marginal"
                            else disp[m, 0, mirror] + disp[m, 0, i])
                 point = window[j] - window[-1] + mean[m, i]
-                total += multivariate_normal.logpdf(point, mu, sig)
+                if source == "across":   # the across-road (y) marginal alone
+                    total += norm.logpdf(point[1], mu[1], np.sqrt(sig[1, 1]))
+                else:
+                    total += multivariate_normal.logpdf(point, mu, sig)
             out[m, i] = total
     return out
 
@@ -63,7 +73,8 @@ reference = jax.jit(lk.window_loglik_reference, static_argnums=(2, 3))
 @settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), rule=st.sampled_from(lk.SHORT_RULES),
        source=st.sampled_from(lk.COV_SOURCES))
-def test_fast_path_and_reference_match_scipy(lib, seed, rule, source):
+def test_fast_path_and_reference_match_scipy(lib, cruise_lib, seed, rule, source):
+    lib = cruise_lib if source == "across" else lib   # across the road needs a road axis
     rng = np.random.default_rng(seed)
     # A noisy drive in a random direction, at a random place: windows near and far from tubes.
     step = rng.uniform(0, 3, size=2)
@@ -79,11 +90,26 @@ def test_fast_path_and_reference_match_scipy(lib, seed, rule, source):
     np.testing.assert_allclose(got_ref[finite], expected[finite], rtol=RTOL, atol=ATOL)
 
 
+def test_across_ignores_the_along_road_motion_and_needs_a_road_axis(lib, cruise_lib):
+    """'across' scores a window by its offsets across the road only: stretching the window along
+    the road changes no number, while it does change the full displacement likelihood."""
+    rng = np.random.default_rng(4)
+    window = np.cumsum(np.array([2.0, 0.0]) + rng.normal(0, 0.2, (W, 2)), 0).astype(np.float32)
+    stretched = window * np.array([1.3, 1.0], np.float32)
+    across = lk.likelihood_tables(cruise_lib, W, "extrapolate", "across")
+    full = lk.likelihood_tables(cruise_lib, W, "extrapolate", "displacement")
+    np.testing.assert_allclose(np.asarray(fast(across, stretched)), np.asarray(fast(across, window)), rtol=1e-5)
+    changed = np.asarray(fast(full, stretched)) - np.asarray(fast(full, window))
+    assert np.max(np.abs(changed[np.isfinite(changed)])) > 1.0
+    with pytest.raises(ValueError, match="cruise-frame"):
+        lk.likelihood_tables(lib, W, "extrapolate", "across")
+
+
 def test_demo_windows_match_scipy(lib):
     # Windows cut from a demonstration: the regime where terms nearly cancel.
     pos, lens, _ = tubes.synthetic_demonstrations(jax.random.PRNGKey(7), 1, t_max=40,
                                                   distance=60.0)
-    for source in lk.COV_SOURCES:
+    for source in (c for c in lk.COV_SOURCES if c != "across"):   # across: a cruise-frame library, above
         tables = lk.likelihood_tables(lib, W, "extrapolate", source)
         for n in range(3):
             for end in (W, 15, int(lens[n])):

@@ -198,20 +198,21 @@ def heldout_protocol(cfg: ScenarioConfig, model: flt.IntentModel, key, tracks, l
 
 
 def evaluate(cfg: ScenarioConfig, successors=None, short_rule: str = "extrapolate",
-             cov_source: str = "displacement", seed: int = 0,
+             cov_source: str | None = None, seed: int = 0,
              lib: tubes.TubeLibrary | None = None, source: str = "demonstrations",
              paper_tests: int | None = None) -> IntentEvaluation:
     """The ``intent.json`` payload for one scenario (module docstring).
 
     successors: None (``cfg.intent.successors``) or anything :func:`make_transitions` takes;
-    short_rule, cov_source: the likelihood's options (:mod:`jaxrisk.intent.likelihood`).
-    Predictions use the displacement covariance (:func:`jaxrisk.intent.predict.predict`).
+    short_rule, cov_source: the likelihood's options (:mod:`jaxrisk.intent.likelihood`; cov_source
+    None: ``intent.likelihood_cov``). Predictions use the displacement covariance (:func:`jaxrisk.intent.predict.predict`).
     lib: evaluate this library (e.g. ``jaxrisk fit --tracks``) instead of fitting the config's
     demonstrations; source names where it came from in ``settings``. paper_tests: the paper
     protocol's number of tests (default ``PAPER_TESTS``, the paper's).
     """
     t0 = time.perf_counter()
     e, i = cfg.experiment, cfg.intent
+    cov_source = str(i.likelihood_cov) if cov_source is None else cov_source
     if lib is None:
         lib = fit_library(cfg, world_demos.generate_demonstrations(cfg, e.demo_seed, e.demos_per_maneuver))
     succ = list(i.successors) if successors is None else successors

@@ -113,7 +113,7 @@ def fit_library(cfg: ScenarioConfig, demos, *, source: str = "", progress: bool 
 
 
 def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "extrapolate",
-                 cov_source: str = "displacement", successors=None, calibrate: bool | None = None,
+                 cov_source: str | None = None, successors=None, calibrate: bool | None = None,
                  speed: SpeedModel | None = None) -> IntentModel:
     """The recognizer of ``cfg`` on ``lib``: the config's window, successors and switch
     probability, and every parameter a refined library carries (its temperature, and its
@@ -124,6 +124,7 @@ def intent_model(cfg: ScenarioConfig, lib: TubeLibrary, *, short_rule: str = "ex
     included."""
     i = cfg.intent
     succ = list(i.successors) if successors is None else successors
+    cov_source = str(i.likelihood_cov) if cov_source is None else cov_source
     model = library_intent_model(lib, i.window, succ, i.switch_prob, short_rule, cov_source)
     # A recorded config has no world to calibrate on: its recognizer reports no mismatch.
     if (cfg.mismatch.enabled and cfg.simulated) if calibrate is None else calibrate:

@@ -16,6 +16,14 @@ Covariance ``cov_source``:
   and every cruising window is drawn to the first clocks of whichever maneuver starts by
   cruising, which costs accuracy, FDE and NLL on held-out drivers (README, *Intent recognition*).
 * ``"marginal"``: C = Sigma[M][k_j], eq. 5 as printed.
+* ``"across"`` (cruise-frame libraries): the displacement covariance's across-road entry alone,
+  a one-dimensional Gaussian of each point's offset across the road. In the cruise frame the
+  along-road part of a tube is the mean of how its demonstration drivers sped up or slowed
+  down for their own traffic, and the along-road model (:mod:`jaxrisk.intent.longitudinal`)
+  replaces it for prediction; left in the likelihood it outvotes the lateral evidence (a lane
+  changer that holds its speed while it drifts half a metre toward the next lane is scored
+  -30 nats along the road at ``change_right``'s moving clocks, where demonstrators slowed by
+  1.3 m over the window, and 0 across; README, *Experiments*).
 
 Clocks with fewer than w predecessors (i < w - 1, so some k_j < 0) need a rule for where
 the vehicle was before its maneuver began:
@@ -63,7 +71,7 @@ import numpy as np
 from flax import struct
 
 from ..options import CovSource, ShortRule, values
-from .tubes import TubeLibrary
+from .tubes import START_FRAME, TubeLibrary
 
 SHORT_RULES = values(ShortRule)
 COV_SOURCES = values(CovSource)
@@ -161,6 +169,8 @@ def likelihood_tables(lib: TubeLibrary, window: int = 10, short_rule: str = "ext
         raise ValueError(f"window must be >= 2 points, got {window}")
     if cov_source not in COV_SOURCES:
         raise ValueError(f"cov_source must be one of {COV_SOURCES}, got {cov_source!r}")
+    if cov_source == "across" and tuple(lib.cruise_axis) == START_FRAME:
+        raise ValueError("cov_source 'across' needs a cruise-frame library (a road axis to be across)")
     return _tables(lib, window, short_rule, cov_source)
 
 
@@ -168,8 +178,16 @@ def likelihood_tables(lib: TubeLibrary, window: int = 10, short_rule: str = "ext
 def _tables(lib: TubeLibrary, window: int, short_rule: str, cov_source: str
             ) -> LikelihoodTables:
     mu_k, cov_k, usable = aligned_gaussians(lib, window, short_rule, cov_source)
-    pk, logdet = inv_logdet_2x2(cov_k)                          # (M, L, w, 2, 2), (M, L, w)
     delta = lib.mean[:, :, None, :] - mu_k                      # (M, L, w, 2)
+    if cov_source == "across":   # the 1-D Gaussian of the across-road offset (feature dy^2, dy)
+        precision = 1.0 / cov_k[..., 1, 1]
+        zero = jnp.zeros_like(precision)
+        p_delta = precision * delta[..., 1]
+        quad = delta[..., 1] * p_delta
+        feats = jnp.stack([zero, zero, precision, zero, 2.0 * p_delta], axis=-1)
+        const = -0.5 * jnp.sum(quad - jnp.log(precision) + _LOG_2PI, axis=-1)
+        return LikelihoodTables(coef=jnp.transpose(feats, (2, 3, 0, 1)), const=jnp.where(usable, const, -jnp.inf))
+    pk, logdet = inv_logdet_2x2(cov_k)                          # (M, L, w, 2, 2), (M, L, w)
     p_delta = jnp.einsum("mijab,mijb->mija", pk, delta)
     quad = jnp.einsum("mija,mija->mij", delta, p_delta)
     feats = jnp.stack([pk[..., 0, 0], 0.5 * (pk[..., 0, 1] + pk[..., 1, 0]), pk[..., 1, 1],
@@ -206,7 +224,11 @@ def window_loglik_reference(lib: TubeLibrary, window, short_rule: str = "extrapo
     window = jnp.asarray(window, lib.mean.dtype)
     mu_k, cov_k, usable = aligned_gaussians(lib, window.shape[0], short_rule, cov_source)
     shifted = window[None, None] - window[-1] + lib.mean[:, :, None, :]     # (M, L, w, 2)
-    ll = jnp.sum(gaussian_logpdf(shifted - mu_k, jnp.linalg.cholesky(cov_k)), axis=-1)
+    if cov_source == "across":
+        resid, var = (shifted - mu_k)[..., 1], cov_k[..., 1, 1]
+        ll = jnp.sum(-0.5 * (resid**2 / var + jnp.log(2.0 * jnp.pi * var)), axis=-1)
+    else:
+        ll = jnp.sum(gaussian_logpdf(shifted - mu_k, jnp.linalg.cholesky(cov_k)), axis=-1)
     return jnp.where(usable, ll, -jnp.inf)
 
 
