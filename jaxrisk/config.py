@@ -79,6 +79,13 @@ class WorldConfig:
             return (math.sqrt(2.0) * self.vehicle_length_m, math.sqrt(2.0) * self.vehicle_width_m)
         return (self.safety_distance_m, self.safety_distance_m)
 
+    @property
+    def safety_scale(self) -> tuple[float, float]:
+        """Factors on (along, across) offsets that map the near-collision region onto the disk of
+        radius ``safety_axes_m[1]``: (1, 1) for the disk."""
+        along, across = self.safety_axes_m
+        return (across / along, 1.0)
+
 
 @dataclass(frozen=True)
 class LeftTurnConfig:

@@ -123,8 +123,7 @@ def classify_near_collisions(cfg: ScenarioConfig, rec: TrialRecords) -> dict:
     ``"<agent maneuver> <ahead|beside|behind> <agent changing|agent in lane> <ego changing|ego in lane>"``."""
     w = cfg.world.lane_width_m
     names = cfg.agents.maneuvers
-    along, across = cfg.world.safety_axes_m
-    scale = np.array([across / along, 1.0])  # the world's near-collision metric (Scenario.ego_agent_distance)
+    scale = np.array(cfg.world.safety_scale)  # the world's near-collision metric (Scenario.ego_agent_distance)
     kinds = Counter()
     for i in np.flatnonzero(rec.outcome == 1):
         k = int(rec.steps[i])

@@ -179,20 +179,19 @@ def _tables(lib: TubeLibrary, window: int, short_rule: str, cov_source: str
             ) -> LikelihoodTables:
     mu_k, cov_k, usable = aligned_gaussians(lib, window, short_rule, cov_source)
     delta = lib.mean[:, :, None, :] - mu_k                      # (M, L, w, 2)
-    if cov_source == "across":   # the 1-D Gaussian of the across-road offset (feature dy^2, dy)
+    if cov_source == "across":   # the 1-D Gaussian of the across-road offset (features dy^2, dy)
         precision = 1.0 / cov_k[..., 1, 1]
         zero = jnp.zeros_like(precision)
         p_delta = precision * delta[..., 1]
-        quad = delta[..., 1] * p_delta
         feats = jnp.stack([zero, zero, precision, zero, 2.0 * p_delta], axis=-1)
-        const = -0.5 * jnp.sum(quad - jnp.log(precision) + _LOG_2PI, axis=-1)
-        return LikelihoodTables(coef=jnp.transpose(feats, (2, 3, 0, 1)), const=jnp.where(usable, const, -jnp.inf))
-    pk, logdet = inv_logdet_2x2(cov_k)                          # (M, L, w, 2, 2), (M, L, w)
-    p_delta = jnp.einsum("mijab,mijb->mija", pk, delta)
-    quad = jnp.einsum("mija,mija->mij", delta, p_delta)
-    feats = jnp.stack([pk[..., 0, 0], 0.5 * (pk[..., 0, 1] + pk[..., 1, 0]), pk[..., 1, 1],
-                       2.0 * p_delta[..., 0], 2.0 * p_delta[..., 1]], axis=-1)  # (M, L, w, 5)
-    const = -0.5 * jnp.sum(quad + logdet + 2.0 * _LOG_2PI, axis=-1)
+        const = -0.5 * jnp.sum(delta[..., 1] * p_delta - jnp.log(precision) + _LOG_2PI, axis=-1)
+    else:
+        pk, logdet = inv_logdet_2x2(cov_k)                      # (M, L, w, 2, 2), (M, L, w)
+        p_delta = jnp.einsum("mijab,mijb->mija", pk, delta)
+        quad = jnp.einsum("mija,mija->mij", delta, p_delta)
+        feats = jnp.stack([pk[..., 0, 0], 0.5 * (pk[..., 0, 1] + pk[..., 1, 0]), pk[..., 1, 1],
+                           2.0 * p_delta[..., 0], 2.0 * p_delta[..., 1]], axis=-1)  # (M, L, w, 5)
+        const = -0.5 * jnp.sum(quad + logdet + 2.0 * _LOG_2PI, axis=-1)
     const = jnp.where(usable, const, -jnp.inf)
     return LikelihoodTables(coef=jnp.transpose(feats, (2, 3, 0, 1)), const=const)
 

@@ -229,10 +229,10 @@ class Scenario:
         collision is a distance below the across semi-axis (the plain centre distance for the
         disk); inactive agents at FAR."""
         p = self.positions(state)
-        along, across = self.cfg.world.safety_axes_m
         d = p[1:] - p[0]
-        if along != across:
-            d = d * jnp.array([across / along, 1.0], d.dtype)
+        scale = self.cfg.world.safety_scale
+        if scale != (1.0, 1.0):   # the disk keeps its unscaled program
+            d = d * jnp.array(scale, d.dtype)
         dist = jnp.linalg.norm(d, axis=-1)
         return jnp.where(state.mask[1:], dist, FAR)
 
