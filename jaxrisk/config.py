@@ -127,8 +127,8 @@ class LaneChangeConfig:
     follow_time_headway_s: Range = _positive(Range(1.2, 2.0))
     follow_min_gap_m: float = _positive(4.0)
     ego_follow_time_headway_s: float = _positive(1.5)
-    ego_comfort_decel_mps2: float = _positive(2.0, "slow_down: comfortable braking toward the adjacent traffic's speed")
-    ego_slow_lookahead_m: float = _positive(60.0, "slow_down: adjacent-lane vehicles this far ahead set its target speed")
+    ego_comfort_decel_mps2: float = _positive(2.0, "slow_down: its largest braking, yielding to the adjacent traffic")
+    ego_slow_lookahead_m: float = _positive(60.0, "slow_down: it yields to adjacent-lane vehicles up to this far ahead")
 
 
 @dataclass(frozen=True)

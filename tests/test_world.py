@@ -360,20 +360,40 @@ def test_gap_accepted_matches_brute_force():
 
 
 # ---------------------------------------------------------------- lane change: the ego's actions
-def test_slow_down_brakes_comfortably_to_the_adjacent_speed(lane_change_cfg):
-    g = lane_change_cfg.lane_change
-    sc, state = _lane_scene(lane_change_cfg, agent_s=30.0, agent_v=9.0, ttc=50.0, gap=500.0)
+def _yield_reference(v, gap, v_l, cfg):
+    """slow_down's braking behind an adjacent vehicle, written out: the IDM (Treiber et al. 2000)
+    with the ego's car-following parameters, clipped to [-comfortable deceleration, 0]."""
+    g, w = cfg.lane_change, cfg.world
+    a, b = w.max_accel_mps2, g.ego_comfort_decel_mps2
+    s_star = g.follow_min_gap_m + max(0.0, v * g.ego_follow_time_headway_s + v * (v - v_l) / (2 * math.sqrt(a * b)))
+    idm = a * (1 - (v / g.ego_speed_mps) ** 4 - (s_star / max(gap, 0.1)) ** 2)
+    return min(max(idm, -b), 0.0)
+
+
+@pytest.mark.parametrize("agent_s, agent_v", [(3.0, 14.0),    # beside, as fast: brakes to let it in
+                                              (12.0, 9.0),    # just ahead, slower: opens a gap behind it
+                                              (45.0, 14.0)])  # far ahead, as fast: brakes gently
+def test_slow_down_yields_to_the_adjacent_traffic_as_if_it_had_merged(lane_change_cfg, agent_s, agent_v):
+    """The ego (14 m/s) behind or beside an agent in the next lane, no vehicle in its own lane:
+    slow_down brakes as the IDM would behind that agent, comfortably, never harder; matching the
+    agent's speed (the rule before) would not brake at all in the first case."""
+    cfg = lane_change_cfg
+    sc, state = _lane_scene(cfg, agent_s=agent_s, agent_v=agent_v, ttc=50.0, gap=500.0)
     slow = sc.actions.index("slow_down")
     step = jax.jit(sc.step)
-    v = 14.0
-    dt = lane_change_cfg.world.control_period_s
-    for _ in range(25):  # the agent stays beside or ahead, within the look-ahead, throughout
+    dt, length = cfg.world.control_period_s, cfg.world.vehicle_length_m
+    braked = 0.0
+    for _ in range(15):
+        v, ahead, v_l = (float(state.kin.v[0]), float(state.kin.s[3] - state.kin.s[0]), float(state.kin.v[3]))
+        want = _yield_reference(v, ahead - length, v_l, cfg)
         state = step(state, slow)
-        # Hand integration: accel = clip(v_adjacent - v, -comfort, 0), held over the period.
-        v = v + float(np.clip(9.0 - v, -g.ego_comfort_decel_mps2, 0.0)) * dt
-        np.testing.assert_allclose(float(state.kin.v[0]), v, atol=1e-4)
-    assert 9.0 <= float(state.kin.v[0]) < 9.2
+        np.testing.assert_allclose(float(state.kin.v[0]), v + want * dt, atol=1e-4)
+        braked = min(braked, want)
     assert float(state.kin.d[0]) == pytest.approx(0.0, abs=1e-5)  # slow_down keeps the lane
+    if agent_s < 20.0:
+        assert braked == pytest.approx(-cfg.lane_change.ego_comfort_decel_mps2)
+    else:
+        assert -cfg.lane_change.ego_comfort_decel_mps2 < braked < 0.0
 
 
 def test_slow_down_without_adjacent_traffic_sheds_2_mps_and_keep_lane_cruises(lane_change_cfg):

@@ -303,22 +303,30 @@ class Scenario:
         last-resort safety layer that does not anticipate a cut-in."""
         return self._leader(0, kin, kin.d[0], lane_target, mask, 0.5 * self.lane_width)
 
-    def slow_down_speed(self, kin: Kinematics, mask):
-        """() target speed of ``slow_down``: the slowest active vehicle in an adjacent lane from
-        beside the ego to ``ego_slow_lookahead_m`` ahead (the traffic a cut-in would come from),
-        else 2 m/s below the ego's speed."""
+    def yield_accel(self, kin: Kinematics, mask):
+        """() the braking of ``slow_down``: the ego yields to the adjacent-lane traffic from beside
+        it to ``ego_slow_lookahead_m`` ahead (where a cut-in would come from) as if that traffic had
+        already merged: the IDM's acceleration behind the most constraining such vehicle, with the
+        ego's own car-following parameters, clipped to [-ego_comfort_decel_mps2, 0]; the full
+        comfortable braking when there is none. Matching the adjacent speed (the rule before)
+        opened no gap to a vehicle already beside or just ahead, so no ego action could make room
+        for its cut-in (README, *The world*)."""
         g = self.cfg.lane_change
         lateral = jnp.abs(kin.d - kin.d[0])
         ahead = kin.s - kin.s[0]
         near = (mask & (jnp.arange(self.num_vehicles) > 0) & (lateral > 0.5 * self.lane_width)
                 & (lateral < 1.5 * self.lane_width) & (ahead > -self.cfg.world.vehicle_length_m)
                 & (ahead < g.ego_slow_lookahead_m))
-        return jnp.where(jnp.any(near), jnp.min(jnp.where(near, kin.v, FAR)), jnp.maximum(kin.v[0] - 2.0, 0.0))
+        behind = idm_accel(kin.v[0], ahead - self.cfg.world.vehicle_length_m, kin.v, g.ego_speed_mps,
+                           g.ego_follow_time_headway_s, g.follow_min_gap_m, self.limits.max_accel,
+                           g.ego_comfort_decel_mps2)
+        accel = jnp.min(jnp.where(near, behind, FAR))
+        return jnp.clip(jnp.where(jnp.any(near), accel, -g.ego_comfort_decel_mps2), -g.ego_comfort_decel_mps2, 0.0)
 
-    def ego_controls(self, kin: Kinematics, lane_target, ego_action, leader_gap, leader_v, slow_speed):
+    def ego_controls(self, kin: Kinematics, lane_target, ego_action, leader_gap, leader_v, yielding):
         """Ego (accel, lateral speed) for a discrete action. All scalars. Lane change: every
         action cruises at ``ego_speed_mps`` with car following (``ego_leader``); ``slow_down``
-        also brakes at most ``ego_comfort_decel_mps2`` toward ``slow_speed`` (and never speeds
+        brakes by ``yielding`` (:meth:`yield_accel`) where that is the stronger (and never speeds
         up)."""
         if self.kind == "left_turn":
             g = self.cfg.left_turn
@@ -328,7 +336,6 @@ class Scenario:
         g = self.cfg.lane_change
         accel = idm_accel(kin.v[0], leader_gap, leader_v, g.ego_speed_mps, g.ego_follow_time_headway_s,
                           g.follow_min_gap_m, self.limits.max_accel)
-        yielding = jnp.clip(slow_speed - kin.v[0], -g.ego_comfort_decel_mps2, 0.0)
         accel = jnp.where(ego_action == self.a_slow, jnp.minimum(accel, yielding), accel)
         return accel, 2.0 * (lane_target - kin.d[0])
 
@@ -382,7 +389,7 @@ class Scenario:
             gap, v_lead, slow = FAR, 0.0, 0.0
         else:
             gap, v_lead = self.ego_leader(state.kin, target0, state.mask)
-            slow = self.slow_down_speed(state.kin, state.mask)
+            slow = self.yield_accel(state.kin, state.mask)
         ego_a, ego_lat = self.ego_controls(state.kin, target0, ego_action, gap, v_lead, slow)
         accel, lat = accel.at[0].set(ego_a), lat.at[0].set(ego_lat)
         kin = step_kinematics(state.kin, accel, lat, self.dt, self.substeps, self.limits)
@@ -433,7 +440,7 @@ class Scenario:
                 gap, v_lead, slow = FAR, 0.0, 0.0
             else:
                 gap, v_lead = self.ego_leader(others, target_new, state.mask)
-                slow = self.slow_down_speed(others, state.mask)
+                slow = self.yield_accel(others, state.mask)
             ego_a, ego_lat = self.ego_controls(kin, target_new, a, gap, v_lead, slow)
             ego_only = jax.tree.map(lambda x: x[:1], kin)
             nk = step_kinematics(ego_only, ego_a[None], ego_lat[None], self.dt, self.substeps, self.limits)
