@@ -105,6 +105,26 @@ def test_across_ignores_the_along_road_motion_and_needs_a_road_axis(lib, cruise_
         lk.likelihood_tables(lib, W, "extrapolate", "across")
 
 
+def test_across_is_across_the_library_road_axis(cruise_lib):
+    """A road along any direction: the demonstrations and the window rotated by 30 degrees, the
+    library's cruise axis with them, give the same 'across' likelihood as along x (fast path and
+    reference), so the offsets scored are those across the road, not along y."""
+    theta = np.deg2rad(30.0)
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]], np.float32)
+    pos, lens, man = tubes.synthetic_demonstrations(jax.random.PRNGKey(0), 6, t_max=40, distance=60.0)
+    rotated = tubes.build_library(np.asarray(pos) @ rot.T, lens, man, tubes.SYNTHETIC_MANEUVERS, 0.2,
+                                  cruise_axis=tuple(float(a) for a in rot[:, 0]))
+    rng = np.random.default_rng(5)
+    window = np.cumsum(np.array([2.0, 0.0]) + rng.normal(0, 0.2, (W, 2)), 0).astype(np.float32)
+    want = np.asarray(fast(lk.likelihood_tables(cruise_lib, W, "extrapolate", "across"), window))
+    finite = np.isfinite(want)
+    for got in (fast(lk.likelihood_tables(rotated, W, "extrapolate", "across"), window @ rot.T),
+                reference(rotated, window @ rot.T, "extrapolate", "across")):
+        got = np.asarray(got)
+        np.testing.assert_array_equal(np.isfinite(got), finite)
+        np.testing.assert_allclose(got[finite], want[finite], rtol=RTOL, atol=ATOL)
+
+
 def test_demo_windows_match_scipy(lib):
     # Windows cut from a demonstration: the regime where terms nearly cancel.
     pos, lens, _ = tubes.synthetic_demonstrations(jax.random.PRNGKey(7), 1, t_max=40,

@@ -362,12 +362,13 @@ def test_gap_accepted_matches_brute_force():
 # ---------------------------------------------------------------- lane change: the ego's actions
 def _yield_reference(v, gap, v_l, cfg):
     """slow_down's braking behind an adjacent vehicle, written out: the IDM (Treiber et al. 2000)
-    with the ego's car-following parameters, clipped to [-comfortable deceleration, 0]."""
+    with the ego's car-following parameters (its comfortable deceleration b = 2 m/s^2 in s*),
+    clipped to [-ego_comfort_decel_mps2, 0]."""
     g, w = cfg.lane_change, cfg.world
-    a, b = w.max_accel_mps2, g.ego_comfort_decel_mps2
+    a, b = w.max_accel_mps2, 2.0
     s_star = g.follow_min_gap_m + max(0.0, v * g.ego_follow_time_headway_s + v * (v - v_l) / (2 * math.sqrt(a * b)))
     idm = a * (1 - (v / g.ego_speed_mps) ** 4 - (s_star / max(gap, 0.1)) ** 2)
-    return min(max(idm, -b), 0.0)
+    return min(max(idm, -g.ego_comfort_decel_mps2), 0.0)
 
 
 @pytest.mark.parametrize("agent_s, agent_v", [(3.0, 14.0),    # beside, as fast: brakes to let it in

@@ -16,8 +16,9 @@ Covariance ``cov_source``:
   and every cruising window is drawn to the first clocks of whichever maneuver starts by
   cruising, which costs accuracy, FDE and NLL on held-out drivers (README, *Intent recognition*).
 * ``"marginal"``: C = Sigma[M][k_j], eq. 5 as printed.
-* ``"across"`` (cruise-frame libraries): the displacement covariance's across-road entry alone,
-  a one-dimensional Gaussian of each point's offset across the road. In the cruise frame the
+* ``"across"`` (cruise-frame libraries): the displacement covariance's across-road part alone,
+  n' C n with n the normal to the road axis, a one-dimensional Gaussian of each point's offset
+  n . d across the road. In the cruise frame the
   along-road part of a tube is the mean of how its demonstration drivers sped up or slowed
   down for their own traffic, and the along-road model (:mod:`jaxrisk.intent.longitudinal`)
   replaces it for prediction; left in the likelihood it outvotes the lateral evidence (a lane
@@ -71,7 +72,7 @@ import numpy as np
 from flax import struct
 
 from ..options import CovSource, ShortRule, values
-from .tubes import START_FRAME, TubeLibrary
+from .tubes import START_FRAME, TubeLibrary, road_axes
 
 SHORT_RULES = values(ShortRule)
 COV_SOURCES = values(CovSource)
@@ -179,12 +180,15 @@ def _tables(lib: TubeLibrary, window: int, short_rule: str, cov_source: str
             ) -> LikelihoodTables:
     mu_k, cov_k, usable = aligned_gaussians(lib, window, short_rule, cov_source)
     delta = lib.mean[:, :, None, :] - mu_k                      # (M, L, w, 2)
-    if cov_source == "across":   # the 1-D Gaussian of the across-road offset (features dy^2, dy)
-        precision = 1.0 / cov_k[..., 1, 1]
-        zero = jnp.zeros_like(precision)
-        p_delta = precision * delta[..., 1]
-        feats = jnp.stack([zero, zero, precision, zero, 2.0 * p_delta], axis=-1)
-        const = -0.5 * jnp.sum(delta[..., 1] * p_delta - jnp.log(precision) + _LOG_2PI, axis=-1)
+    if cov_source == "across":   # the 1-D Gaussian of the offset n . d across the road
+        n = road_axes(lib, delta.dtype, "cov_source 'across'")[1]
+        precision = 1.0 / jnp.einsum("...ab,a,b->...", cov_k, n, n)
+        offset = delta @ n
+        p_delta = precision * offset
+        # (n . d)^2 = n_x^2 dx^2 + n_x n_y (2 dx dy) + n_y^2 dy^2; along x: the dy^2 and dy terms alone
+        feats = jnp.stack([precision * n[0] ** 2, precision * n[0] * n[1], precision * n[1] ** 2,
+                           2.0 * p_delta * n[0], 2.0 * p_delta * n[1]], axis=-1)
+        const = -0.5 * jnp.sum(offset * p_delta - jnp.log(precision) + _LOG_2PI, axis=-1)
     else:
         pk, logdet = inv_logdet_2x2(cov_k)                      # (M, L, w, 2, 2), (M, L, w)
         p_delta = jnp.einsum("mijab,mijb->mija", pk, delta)
@@ -224,7 +228,8 @@ def window_loglik_reference(lib: TubeLibrary, window, short_rule: str = "extrapo
     mu_k, cov_k, usable = aligned_gaussians(lib, window.shape[0], short_rule, cov_source)
     shifted = window[None, None] - window[-1] + lib.mean[:, :, None, :]     # (M, L, w, 2)
     if cov_source == "across":
-        resid, var = (shifted - mu_k)[..., 1], cov_k[..., 1, 1]
+        n = road_axes(lib, window.dtype, "cov_source 'across'")[1]
+        resid, var = (shifted - mu_k) @ n, jnp.einsum("...ab,a,b->...", cov_k, n, n)
         ll = jnp.sum(-0.5 * (resid**2 / var + jnp.log(2.0 * jnp.pi * var)), axis=-1)
     else:
         ll = jnp.sum(gaussian_logpdf(shifted - mu_k, jnp.linalg.cholesky(cov_k)), axis=-1)

@@ -84,7 +84,9 @@ import optax
 from flax import struct
 
 from .speed_model import FOLLOW_PARAMS, CarFollowing, SpeedModel, Traffic, speed_arrays, speed_from_arrays, speed_kind
-from .tubes import START_FRAME, TubeLibrary
+from .tubes import START_FRAME, TubeLibrary, road_axes
+
+ALONG_ROAD = "the observed-speed model"   # what needs the road axes, in their error
 
 __all__ = ["FOLLOW_PARAMS", "CarFollowing", "SpeedModel", "Traffic", "speed_arrays", "speed_from_arrays", "speed_kind"]
 
@@ -92,7 +94,7 @@ __all__ = ["FOLLOW_PARAMS", "CarFollowing", "SpeedModel", "Traffic", "speed_arra
 def traffic_from_windows(lib: TubeLibrary, windows, valid) -> Traffic:
     """:class:`Traffic` of the other vehicles' windows (K, w >= 2, 2), newest last; valid (K,)."""
     windows = jnp.asarray(windows, lib.mean.dtype)
-    u, _ = _axes(lib, windows.dtype)
+    u, _ = road_axes(lib, windows.dtype, ALONG_ROAD)
     return Traffic(position=windows[:, -1], speed=(windows[:, -1] - windows[:, -2]) @ u / lib.control_period,
                    valid=jnp.asarray(valid, bool))
 
@@ -101,7 +103,7 @@ def car_following(lib: TubeLibrary, lane_width: float, vehicle_length: float, ma
                   accel=1.5, decel=2.0, headway=1.5, min_gap=2.0, substeps: int = 4) -> CarFollowing:
     """A law for ``lib``'s maneuvers, its lanes from the tubes (:attr:`CarFollowing.lane_offset`),
     at the given parameters (defaults: Treiber et al.'s typical values, the fit's start)."""
-    u, n = (np.asarray(a, np.float64) for a in _axes(lib, jnp.float32))
+    u, n = (np.asarray(a, np.float64) for a in road_axes(lib, jnp.float32, ALONG_ROAD))
     mean, last = np.asarray(lib.mean, np.float64), np.asarray(lib.length) - 1
     offset = (mean[np.arange(lib.num_maneuvers), last] - mean[:, 0]) @ n
     f = lambda x: jnp.asarray(x, jnp.float32)
@@ -119,7 +121,7 @@ def follow_deviation(lib: TubeLibrary, follow: CarFollowing, window, traffic: Tr
     # batched, each is then one contiguous (agents,) vector and the integration loop is
     # elementwise. XLA's CPU code for the (agents, M, K) form did not vectorise (3000 agents:
     # 8.5 ms against 1.7 ms; the same formulas, equal to float32 rounding, README).
-    u, n = _axes(lib, window.dtype)
+    u, n = road_axes(lib, window.dtype, ALONG_ROAD)
     x0, y0 = window[-1] @ u, window[-1] @ n
     v0 = observed_speed(lib, window)
     others = range(traffic.position.shape[0])
@@ -174,16 +176,9 @@ def follow_deviation(lib: TubeLibrary, follow: CarFollowing, window, traffic: Tr
     return deviation if lane_offset is None else deviation[0]
 
 
-def _axes(lib: TubeLibrary, dtype):
-    if tuple(lib.cruise_axis) == START_FRAME:
-        raise ValueError("the observed-speed model needs a library in the cruise frame (a road axis)")
-    u = jnp.asarray(lib.cruise_axis, dtype)
-    return u, jnp.stack([-u[1], u[0]])
-
-
 def observed_speed(lib: TubeLibrary, window) -> jax.Array:
     """() the window's newest along-road speed u . (x_w - x_{w-1}) / dt (m/s)."""
-    u, _ = _axes(lib, window.dtype)
+    u, _ = road_axes(lib, window.dtype, ALONG_ROAD)
     return jnp.dot(window[-1] - window[-2], u) / lib.control_period
 
 
@@ -197,7 +192,7 @@ def along_motion(lib: TubeLibrary, speed, horizon: int) -> jax.Array:
 def speed_deviations(lib: TubeLibrary, window) -> jax.Array:
     """(w - 2,) e_j = u . (x_j - x_w) + v dt (w - j): the window's along-road deviation from a
     line through its newest point at its newest speed (module docstring)."""
-    u, _ = _axes(lib, window.dtype)
+    u, _ = road_axes(lib, window.dtype, ALONG_ROAD)
     return _deviations(window @ u, jnp)
 
 
@@ -212,7 +207,7 @@ def speed_motion(lib: TubeLibrary, speed: SpeedModel, window, horizon: int, traf
     if speed.gain is None:
         return motion
     check_gain(speed, window.shape[0], horizon)
-    u, _ = _axes(lib, window.dtype)
+    u, _ = road_axes(lib, window.dtype, ALONG_ROAD)
     motion = motion + (speed_deviations(lib, window) @ speed.gain)[:, None] * u
     if speed.follow is None:
         return motion
@@ -231,7 +226,7 @@ def check_gain(speed: SpeedModel, window: int, horizon: int) -> None:
 def speed_futures(lib: TubeLibrary, speed: SpeedModel, disp, cov):
     """The tubes' per-state futures disp (M, L, h, 2), cov (M, L, h, 2, 2) made observed-speed
     ones: the across-road part of the displacement, and the module docstring's covariance."""
-    u, n = _axes(lib, disp.dtype)
+    u, n = road_axes(lib, disp.dtype, ALONG_ROAD)
     h = disp.shape[-2]
     if speed.along_var.shape != (lib.num_maneuvers, h):
         raise ValueError(f"SpeedModel.along_var has shape {speed.along_var.shape}, the prediction "
@@ -267,7 +262,7 @@ def fit_speed_model(lib: TubeLibrary, obs, future, label, future_mask=None, *,
 def _residuals(lib: TubeLibrary, obs, future, label, future_mask):
     """(resid (N, h) the along-road residuals r_t of the newest-speed line, dev (N, w - 2) the
     windows' deviations e_j, mask (N, h), label (N,)), float64 NumPy."""
-    u, _ = (np.asarray(a, np.float64) for a in _axes(lib, jnp.float32))
+    u, _ = (np.asarray(a, np.float64) for a in road_axes(lib, jnp.float32, ALONG_ROAD))
     obs, future, label = np.asarray(obs, np.float64), np.asarray(future, np.float64), np.asarray(label)
     mask = np.ones(future.shape[:2], bool) if future_mask is None else np.asarray(future_mask, bool)
     along = obs @ u                                                        # (N, w)

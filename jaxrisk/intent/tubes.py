@@ -140,6 +140,16 @@ class TubeLibrary:
         return self.mean.shape[1]
 
 
+def road_axes(lib: TubeLibrary, dtype, user: str):
+    """(u, n) of a cruise-frame library: its road axis u and the left normal n = (-u_y, u_x), the
+    direction across the road; ``user`` names what needs them in the error a start-frame library
+    raises."""
+    if tuple(lib.cruise_axis) == START_FRAME:
+        raise ValueError(f"{user} needs a library in the cruise frame (a road axis)")
+    u = jnp.asarray(lib.cruise_axis, dtype)
+    return u, jnp.stack([-u[1], u[0]])
+
+
 def cruise_frame(lib: TubeLibrary, window):
     """A window (w, 2), newest last, in the library's frame: (window', speed ()).
 

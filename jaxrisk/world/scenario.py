@@ -303,6 +303,13 @@ class Scenario:
         last-resort safety layer that does not anticipate a cut-in."""
         return self._leader(0, kin, kin.d[0], lane_target, mask, 0.5 * self.lane_width)
 
+    def _ego_following(self, v, gap, v_leader):
+        """The ego's car following (the IDM at its desired speed and headway) behind a vehicle at
+        bumper gap ``gap`` driving ``v_leader``: in its lane, or, for ``slow_down``, one it yields to."""
+        g = self.cfg.lane_change
+        return idm_accel(v, gap, v_leader, g.ego_speed_mps, g.ego_follow_time_headway_s, g.follow_min_gap_m,
+                         self.limits.max_accel)
+
     def yield_accel(self, kin: Kinematics, mask):
         """() the braking of ``slow_down``: the ego yields to the adjacent-lane traffic from beside
         it to ``ego_slow_lookahead_m`` ahead (where a cut-in would come from) as if that traffic had
@@ -317,9 +324,7 @@ class Scenario:
         near = (mask & (jnp.arange(self.num_vehicles) > 0) & (lateral > 0.5 * self.lane_width)
                 & (lateral < 1.5 * self.lane_width) & (ahead > -self.cfg.world.vehicle_length_m)
                 & (ahead < g.ego_slow_lookahead_m))
-        behind = idm_accel(kin.v[0], ahead - self.cfg.world.vehicle_length_m, kin.v, g.ego_speed_mps,
-                           g.ego_follow_time_headway_s, g.follow_min_gap_m, self.limits.max_accel,
-                           g.ego_comfort_decel_mps2)
+        behind = self._ego_following(kin.v[0], ahead - self.cfg.world.vehicle_length_m, kin.v)
         accel = jnp.min(jnp.where(near, behind, FAR))
         return jnp.clip(jnp.where(jnp.any(near), accel, -g.ego_comfort_decel_mps2), -g.ego_comfort_decel_mps2, 0.0)
 
@@ -333,9 +338,7 @@ class Scenario:
             turn = jnp.clip(2.0 * (g.ego_turn_speed_mps - kin.v[0]), -self.limits.max_decel, g.ego_accel_mps2)
             stop = -jnp.minimum(self.limits.max_decel, kin.v[0] / self.dt)
             return jnp.where(ego_action == 1, turn, stop), -2.0 * kin.d[0]
-        g = self.cfg.lane_change
-        accel = idm_accel(kin.v[0], leader_gap, leader_v, g.ego_speed_mps, g.ego_follow_time_headway_s,
-                          g.follow_min_gap_m, self.limits.max_accel)
+        accel = self._ego_following(kin.v[0], leader_gap, leader_v)
         accel = jnp.where(ego_action == self.a_slow, jnp.minimum(accel, yielding), accel)
         return accel, 2.0 * (lane_target - kin.d[0])
 
@@ -386,11 +389,11 @@ class Scenario:
         lat = lat + jnp.where(moving, noise_lat, 0.0)
         target0 = self.ego_lane_target(state.kin, state.lane_target[0], ego_action)
         if self.kind == "left_turn":
-            gap, v_lead, slow = FAR, 0.0, 0.0
+            gap, v_lead, yielding = FAR, 0.0, 0.0
         else:
             gap, v_lead = self.ego_leader(state.kin, target0, state.mask)
-            slow = self.yield_accel(state.kin, state.mask)
-        ego_a, ego_lat = self.ego_controls(state.kin, target0, ego_action, gap, v_lead, slow)
+            yielding = self.yield_accel(state.kin, state.mask)
+        ego_a, ego_lat = self.ego_controls(state.kin, target0, ego_action, gap, v_lead, yielding)
         accel, lat = accel.at[0].set(ego_a), lat.at[0].set(ego_lat)
         kin = step_kinematics(state.kin, accel, lat, self.dt, self.substeps, self.limits)
         lane_start = state.lane_start.at[0].set(jnp.where(target0 != state.lane_target[0], kin.d[0],
@@ -437,11 +440,11 @@ class Scenario:
                                 v=state.kin.v.at[0].set(kin.v[0]), d=state.kin.d.at[0].set(kin.d[0]),
                                 vd=state.kin.vd)
             if self.kind == "left_turn":
-                gap, v_lead, slow = FAR, 0.0, 0.0
+                gap, v_lead, yielding = FAR, 0.0, 0.0
             else:
                 gap, v_lead = self.ego_leader(others, target_new, state.mask)
-                slow = self.yield_accel(others, state.mask)
-            ego_a, ego_lat = self.ego_controls(kin, target_new, a, gap, v_lead, slow)
+                yielding = self.yield_accel(others, state.mask)
+            ego_a, ego_lat = self.ego_controls(kin, target_new, a, gap, v_lead, yielding)
             ego_only = jax.tree.map(lambda x: x[:1], kin)
             nk = step_kinematics(ego_only, ego_a[None], ego_lat[None], self.dt, self.substeps, self.limits)
             kin = jax.tree.map(lambda x, y: x.at[0].set(y[0]), kin, nk)
