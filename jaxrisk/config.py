@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
 
-from .options import (CovSource, Longitudinal, MismatchResponse, NearCollision, Reference, RiskEstimator, ScenarioKind, Scheme,
+from .options import (CovSource, Fallback, Longitudinal, MismatchResponse, NearCollision, Reference, RiskEstimator, ScenarioKind, Scheme,
                       SolverName, TrackFrame, TubeFrame, values)
 
 
@@ -205,6 +205,7 @@ class PlannerConfig:
     risk_bound: float = _prob(0.001, "Delta")
     solver: SolverName = SolverName.RAO_STAR
     max_expansions: int = _f(100_000, 1, None)
+    fallback: Fallback = Fallback.SAFEST
 
 
 @dataclass(frozen=True)

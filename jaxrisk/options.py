@@ -127,6 +127,14 @@ class RiskEstimator(Option):
     POLAR = "polar"
 
 
+class Fallback(Option):
+    """What the ego does at a step where the planner finds no policy within the risk bound
+    (:mod:`jaxrisk.experiments.loop`)."""
+
+    ACTION = "action"    # the scenario's fixed rule (ego.fallback_action; Scenario.fallback_action)
+    SAFEST = "safest"    # the first action of the least-execution-risk policy (planner.problem.safest_action)
+
+
 class SolverName(Option):
     """The CC-(PO)MDP solvers; :data:`jaxrisk.planner.registry.SOLVERS` maps each to its function."""
 

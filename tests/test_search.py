@@ -9,7 +9,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from jaxrisk.planner.exact import solve_exact
-from jaxrisk.planner.problem import ExplicitProblem, evaluate_policy
+from jaxrisk.planner.problem import ExplicitProblem, evaluate_policy, safest_action
 from jaxrisk.planner.rao_star import rao_star
 from jaxrisk.planner.registry import solve
 
@@ -492,3 +492,50 @@ def test_non_tree_rejected(solver):
     )
     with pytest.raises(ValueError, match="two paths"):
         solve(problem, 1.0, solver)
+
+
+@settings(max_examples=150, deadline=None)
+@given(problem=trees())
+def test_safest_action_against_brute_force(problem):
+    """The fallback's policy has the least execution risk of every deterministic policy
+    (enumerated and evaluated independently), and its action and cost are those of one of them.
+    Its tie-break by cost is checked on hand-solved trees below: on random trees near-ties that
+    only rounding separates make the brute-force tie set ill-defined."""
+    evaluated = brute_force(problem)
+    action, er, cost = safest_action(problem)
+    assert er == pytest.approx(min(risk for _, risk, _ in evaluated), abs=RISK_TOL)
+    if _terminal(problem, problem.root):
+        assert action is None
+    else:
+        assert any(pol.get(problem.root) == action and abs(risk - er) <= RISK_TOL and abs(c - cost) <= COST_TOL
+                   for c, risk, pol in evaluated)
+
+
+def test_safest_action_hand_solved():
+    """Root actions: A reaches a failure w.p. 0.5 (er 0.5, cost 1), B is safe but dear (cost 9),
+    C reaches a node whose cheap action is risky and dear one safe (er 0, cost 2 + 3)."""
+    problem = ExplicitProblem(
+        root="r", action_table={"r": ["A", "B", "C"], "m": ["cheap", "safe"]},
+        outcome_table={("r", "A"): [(0.5, "f"), (0.5, "ok")], ("r", "B"): [(1.0, "ok")], ("r", "C"): [(1.0, "m")],
+                       ("m", "cheap"): [(1.0, "f")], ("m", "safe"): [(1.0, "ok")]},
+        cost_table={("r", "A"): 1.0, ("r", "B"): 9.0, ("r", "C"): 2.0, ("m", "cheap"): 0.0, ("m", "safe"): 3.0},
+        terminal=frozenset({"f", "ok"}), failure=frozenset({"f"}))
+    assert safest_action(problem) == ("C", 0.0, 5.0)
+    assert rao_star(problem, 0.0).action == "C"   # the same policy is also the cheapest within 0
+    # Equal risks go to the cheaper action: B and C both safe, B now the cheaper.
+    cheaper_b = ExplicitProblem(root=problem.root, action_table=problem.action_table, outcome_table=problem.outcome_table,
+                                cost_table={**problem.cost_table, ("r", "B"): 4.0},
+                                terminal=problem.terminal, failure=problem.failure)
+    assert safest_action(cheaper_b) == ("B", 0.0, 4.0)
+
+
+def test_safest_action_when_every_policy_fails():
+    """A root that is itself a failure (r = 1): every policy has er 1, so the cheapest is taken,
+    down the tree too (the safer but dearer 'safe' below 'm' is not chosen)."""
+    problem = ExplicitProblem(
+        root="r", action_table={"r": ["A", "B"], "m": ["safe", "cheap"]},
+        outcome_table={("r", "A"): [(1.0, "m")], ("r", "B"): [(1.0, "ok")],
+                       ("m", "safe"): [(1.0, "ok")], ("m", "cheap"): [(1.0, "f")]},
+        cost_table={("r", "A"): 1.0, ("r", "B"): 3.0, ("m", "safe"): 5.0, ("m", "cheap"): 0.5},
+        terminal=frozenset({"f", "ok"}), failure=frozenset({"r", "f"}))
+    assert safest_action(problem) == ("A", 1.0, 1.5)

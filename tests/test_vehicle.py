@@ -25,7 +25,8 @@ from jaxrisk.config import replace
 from jaxrisk.experiments.figures import plot_profile
 from jaxrisk.experiments.profile import (at_horizon, fit_intent_model, planning_case, profile_cell, profile_config,
                                         representative_states)
-from jaxrisk.planner.problem import evaluate_policy
+from jaxrisk.experiments.planners import SearchJob, solve_piece
+from jaxrisk.planner.problem import evaluate_policy, safest_action
 from jaxrisk.planner.rao_star import rao_star
 from jaxrisk.planner.registry import solve
 from jaxrisk.planner.vehicle import (PlanningTables, VehicleProblem, make_planning_tables, solve_gc_paused,
@@ -322,6 +323,25 @@ def test_terminal_outcome_sums_change_no_search(n, H, seed, epsilon, delta):
         (b.feasible, b.action, b.policy, b.cost, b.exec_risk, b.status)
     assert (a.nodes_expanded, a.node_evaluations) == (b.nodes_expanded, b.node_evaluations)
     assert fast.pruned_mass == slow.pruned_mass
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_solve_piece_falls_back_on_the_safest_action(seed):
+    """Where RAO* finds no policy within the bound, ``planner.fallback = 'safest'`` hands the loop
+    the first action of the least-execution-risk policy (and ``'action'`` none: the scenario's
+    rule); a feasible search is untouched either way."""
+    model = BranchModel(np.random.default_rng(seed), 2, 3, 2, 2)
+    tables = jax.tree.map(lambda x: np.asarray(x)[None], model.tables())
+    args = dict(action_costs=(1.0, 1.5, 2.0), decision_s=DECISION_S, goal_s=model.ego_s0 + 0.75 * 2 * V_MAX * DECISION_S,
+                max_speed=V_MAX, num_maneuvers=2, epsilon=0.0)
+    problem = VehicleProblem(model.tables(), **args)
+    safest, least_risk, _ = safest_action(problem)
+    assert least_risk > 0.0   # so that a bound of 0 leaves RAO* no policy
+    for fallback, expected in (("safest", safest), ("action", None)):
+        [out] = solve_piece(tables, 1, SearchJob(args, 0.0, "rao_star", {}, fallback))
+        assert not out.feasible and out.action == expected
+        [free] = solve_piece(tables, 1, SearchJob(args, 1.0, "rao_star", {}, fallback))
+        assert free.feasible and free.action == rao_star(VehicleProblem(model.tables(), **args), 1.0).action
 
 
 def test_invalid_tables_are_rejected():

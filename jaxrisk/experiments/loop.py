@@ -11,7 +11,9 @@ Planners: :mod:`jaxrisk.experiments.planners` (the Table 1 rows and plug-ins).
 
 Fallback: when the planner finds no policy within the bound, the ego takes
 ``Scenario.fallback_action`` (stop, or finish a turn already begun; keep lane with car
-following) and the step is counted.
+following), or with ``planner.fallback = "safest"`` the first action of the policy with the
+least execution risk under the planner's own model (``planner.problem.safest_action``), and the
+step is counted.
 """
 
 from __future__ import annotations
@@ -238,7 +240,7 @@ class ClosedLoop:
     def search_job(self) -> SearchJob:
         solver = self.planner.solver if isinstance(self.planner, SearchPlanner) else self.cfg.planner.solver
         opts = {"max_expansions": self.cfg.planner.max_expansions} if solver == "rao_star" else {}
-        return SearchJob(problem_args(self.cfg, self.sc), self.spec.risk_bound, solver, opts)
+        return SearchJob(problem_args(self.cfg, self.sc), self.spec.risk_bound, solver, opts, str(self.cfg.planner.fallback))
 
     def run(self, keys, progress=None) -> TrialLog:
         """Run B trials (keys (B,) PRNG keys) to completion; ``progress(steps_done)`` per step."""
@@ -290,6 +292,8 @@ class ClosedLoop:
                         log.search_ms[i, k], log.nodes_expanded[i, k], log.pruned_mass[i, k] = ms, nodes, pruned
                         if ok:
                             actions[i], log.feasible[i, k], log.exec_risk[i, k] = action, True, er
+                        elif action is not None:  # the planner's own fallback (planner.fallback)
+                            actions[i] = action
                 if not planner:
                     log.feasible[live_idx, k] = True
                 log.action[live_idx, k] = actions[live_idx]

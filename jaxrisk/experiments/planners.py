@@ -27,12 +27,14 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol, runtime_checkable
 
 import jax
 
+from ..planner.problem import safest_action
 from ..planner.registry import solve
 from ..planner.vehicle import PlanningTables, VehicleProblem
 
@@ -44,18 +46,21 @@ FAVOURABLE = {"left_turn": "slow_down", "lane_change": "keep_lane"}
 
 class SearchJob(NamedTuple):
     """What a planner needs besides the tables: ``VehicleProblem`` keyword arguments, the risk
-    bound, the solver's name and its options (``planner.max_expansions``)."""
+    bound, the solver's name, its options (``planner.max_expansions``) and ``planner.fallback``
+    (``"safest"``: where no policy meets the bound, the outcome carries the first action of the
+    least-execution-risk policy; ``"action"``: none, the loop takes the scenario's rule)."""
 
     problem_args: dict
     risk_bound: float
     solver: str
     options: dict
+    fallback: str = "action"
 
 
 class PlanOutcome(NamedTuple):
-    """One trial's plan: feasible (a policy within the bound was found; else the loop takes
-    the scenario's fallback action), action (index into ``ego.actions``; ignored when not
-    feasible), exec_risk (the policy's execution risk, the claim the sweep reports),
+    """One trial's plan: feasible (a policy within the bound was found), action (index into
+    ``ego.actions``; when not feasible, the planner's own fallback, or None for the scenario's
+    ``Scenario.fallback_action``), exec_risk (the policy's execution risk, the claim the sweep reports),
     search_ms (wall time), nodes_expanded, pruned_mass (joint branch mass dropped by epsilon)."""
 
     feasible: bool
@@ -93,8 +98,14 @@ def solve_piece(tables: PlanningTables, count: int, job: SearchJob) -> list[Plan
     for r in range(count):
         problem = VehicleProblem(jax.tree.map(lambda x: x[r], tables), **job.problem_args)
         res = solve(problem, job.risk_bound, job.solver, **job.options)
-        out.append(PlanOutcome(res.feasible and res.action is not None, res.action, res.exec_risk,
-                               res.wall_time_s * 1e3, res.nodes_expanded, problem.pruned_mass))
+        feasible, action, ms = res.feasible and res.action is not None, res.action, res.wall_time_s * 1e3
+        if not feasible:
+            action = None
+            if job.fallback == "safest":
+                t0 = time.perf_counter()
+                action = safest_action(problem)[0]
+                ms += (time.perf_counter() - t0) * 1e3
+        out.append(PlanOutcome(feasible, action, res.exec_risk, ms, res.nodes_expanded, problem.pruned_mass))
     return out
 
 

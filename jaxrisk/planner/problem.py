@@ -241,6 +241,53 @@ def evaluate_policy(problem: CCProblem, policy: Mapping[Hashable, Hashable]) -> 
     return walk(problem.root)
 
 
+def safest_action(problem: CCProblem) -> tuple[Hashable | None, float, float]:
+    """(action, execution risk, expected cost) at the root of the policy with the least execution
+    risk, ties to the lower expected cost, then to the earlier action; action None at a terminal
+    root. The whole tree is walked (at depth H - 1 through ``terminal_outcome_sums`` where the
+    problem has it), with the semantics above.
+
+    Below a node with r(b) < 1, er(b, a) grows strictly with every child's er, so the safest
+    policy is made of its children's safest policies and the (er, cost) minimum can be taken node
+    by node. Where every policy of a subtree fails for certain (its least er is 1, e.g. r(b) = 1)
+    all of them tie and the cheapest is taken."""
+    terminal_sums = getattr(problem, "terminal_outcome_sums", None)
+
+    def walk(node):
+        """((er, cost, action) of the safest policy, (cost, action) of the cheapest)."""
+        r = node_risk(problem, node)
+        actions = () if problem.is_terminal(node) else tuple(problem.actions(node))
+        if not actions:
+            h = node_heuristic(problem, node)
+            return (r, h, None), (h, None)
+        safest, cheapest = (math.inf, math.inf, None), (math.inf, None)
+        for action in actions:
+            summed = terminal_sums(node, action) if terminal_sums is not None else None
+            if summed is not None:
+                _, missing, weighted, value = summed
+                value_cheapest = value
+            else:
+                probs, children, missing = checked_outcomes(problem, node, action)
+                weighted = value = value_cheapest = 0.0
+                for p, child in zip(probs, children):
+                    (child_risk, child_cost, _), (child_cheapest, _) = walk(child)
+                    weighted += p * child_risk
+                    value += p * child_cost
+                    value_cheapest += p * child_cheapest
+            cost = action_cost(problem, node, action)
+            candidate = (combine_risk(r, missing, weighted), cost + value, action)
+            if candidate[:2] < safest[:2]:
+                safest = candidate
+            if cost + value_cheapest < cheapest[0]:
+                cheapest = (cost + value_cheapest, action)
+        if safest[0] >= 1.0:
+            safest = (1.0, *cheapest)
+        return safest, cheapest
+
+    (er, cost, action), _ = walk(problem.root)
+    return action, er, cost
+
+
 def failed_result(status: str, expanded: int, evaluations: int, t0: float) -> SearchResult:
     return SearchResult(False, None, {}, math.inf, math.inf, expanded, evaluations,
                         time.perf_counter() - t0, status)
