@@ -132,7 +132,8 @@ class Fallback(Option):
     (:mod:`jaxrisk.experiments.loop`)."""
 
     ACTION = "action"    # the scenario's fixed rule (ego.fallback_action; Scenario.fallback_action)
-    SAFEST = "safest"    # the first action of the least-execution-risk policy (planner.problem.safest_action)
+    SAFEST = "safest"    # the first action of the least-execution-risk policy (planner.problem.safest_action;
+    #                      it walks the whole tree: about 0.7 s for 3 agents at H = 3, README "Planner")
 
 
 class SolverName(Option):
