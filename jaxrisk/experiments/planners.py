@@ -54,7 +54,7 @@ class SearchJob(NamedTuple):
     risk_bound: float
     solver: str
     options: dict
-    fallback: str = "action"
+    fallback: str
 
 
 class PlanOutcome(NamedTuple):
