@@ -188,8 +188,12 @@ def far_from_every_path(ego_paths, mean, chol, valid, safety_sq, z_max):
     mean distance exceeded d, this holds however wide the tube is. Non-finite inputs are never
     far (the full computation flags them).
     """
-    gap = jnp.linalg.norm(mean[None] - ego_paths[:, None], axis=-1) - jnp.sqrt(safety_sq)  # (P, S, T)
-    reach = jnp.sqrt(jnp.sum(chol**2, axis=(-2, -1))) * z_max[:, None] + ROUNDING_MARGIN_M  # (S, T)
+    # Written out per component: as reductions over the axes of size 2, XLA's CPU backend hands
+    # these to a library kernel that took a fifth of a table's time.
+    dx, dy = mean[None, ..., 0] - ego_paths[:, None, :, 0], mean[None, ..., 1] - ego_paths[:, None, :, 1]
+    gap = jnp.sqrt(dx * dx + dy * dy) - jnp.sqrt(safety_sq)  # (P, S, T)
+    frobenius_sq = chol[..., 0, 0] ** 2 + chol[..., 0, 1] ** 2 + chol[..., 1, 0] ** 2 + chol[..., 1, 1] ** 2
+    reach = jnp.sqrt(frobenius_sq) * z_max[:, None] + ROUNDING_MARGIN_M  # (S, T)
     far = jnp.isfinite(gap) & jnp.isfinite(reach) & (gap >= reach)
     return jnp.all(jnp.where(valid[None, :, None], far, True))
 
@@ -326,18 +330,21 @@ def risk_tables(
         z_max = jnp.max(jnp.linalg.norm(draws, axis=-1), axis=-1)  # (n, S)
 
     def block_hits(a):
-        m, l, z, ok, zm = a
+        m, l, z, far = a
         compute = lambda: per_block(ego_paths, m, l, z, safety_sq)
         none = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(compute))
-        return jax.lax.cond(far_from_every_path(ego_paths, m, l, ok, safety_sq, zm), none, compute)
+        return jax.lax.cond(far, none, compute)
 
     # lax.map over blocks of branches (a loop, not a vmap): the loop boundary materialises each
     # depth's hits, which otherwise XLA fuses into every consumer and recomputes once per deeper
     # depth; and the cond inside it really skips the sampling of a block that cannot come near
-    # (padding and pruned branches included).
+    # (padding and pruned branches included). The skip tests of all blocks are one vectorised
+    # pass before the loop: inside it each block's small test cost a quarter of a table.
     block = math.gcd(s, SKIP_BLOCK)
     blocks = lambda x: x.reshape((n * s // block, block) + x.shape[2:])
-    hits = jax.lax.map(block_hits, jax.tree.map(blocks, (mean, chol, draws, valid, z_max)))
+    mb, lb, zb, okb, zmb = jax.tree.map(blocks, (mean, chol, draws, valid, z_max))
+    far = jax.vmap(far_from_every_path, in_axes=(None, 0, 0, 0, None, 0))(ego_paths, mb, lb, okb, safety_sq, zmb)
+    hits = jax.lax.map(block_hits, (mb, lb, zb, far))
     hits = jax.tree.map(lambda x: x.reshape((n, s) + x.shape[2:]), hits)
     if estimator == "polar":
         alpha, beta = _first_hit_measures(tuple(h[0] for h in hits), num_actions)  # (n, S, P, H)
