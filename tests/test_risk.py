@@ -554,6 +554,31 @@ def test_encode_prefix():
     assert int(encode_prefix(jnp.array([1]), 2)) == 1
 
 
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 10_000), samples=st.sampled_from([1, 7, 333, 512]), shape=st.sampled_from([(2, 4), (3, 3), (1, 5), (2, 1)]))
+def test_first_hit_stats_equal_the_shares_of_draws(seed, samples, shape):
+    """alpha (first hit at depth d) and beta (no hit before d) per sequence, from the counted form,
+    equal the means over the draws of a loop over every sequence (bit for bit: float32 means of
+    the reference's boolean arrays, so the counting changes no number)."""
+    from jaxrisk.risk.tables import _first_hit_stats
+
+    horizon, num_actions = shape
+    rng = np.random.default_rng(seed)
+    hits = [rng.random((2, num_actions ** (d + 1), samples)) < rng.uniform(0.0, 0.6) for d in range(horizon)]
+    alpha, beta = _first_hit_stats(tuple(jnp.asarray(h) for h in hits), num_actions)
+    first = np.zeros((2, num_actions**horizon, horizon, samples), bool)
+    alive = np.zeros_like(first)
+    for p in range(num_actions**horizon):
+        survivors = np.ones((2, samples), bool)
+        for d in range(horizon):
+            hit = hits[d][:, p // num_actions ** (horizon - 1 - d)]  # the sequence's prefix of length d + 1
+            first[:, p, d], alive[:, p, d] = hit & survivors, survivors
+            survivors = survivors & ~hit
+    mean = lambda x: np.asarray(jnp.mean(jnp.asarray(x), axis=-1, dtype=jnp.float32))
+    np.testing.assert_array_equal(np.asarray(alpha), mean(first))
+    np.testing.assert_array_equal(np.asarray(beta), mean(alive))
+
+
 def test_far_branches_are_skipped_only_when_no_draw_can_hit():
     from jaxrisk.risk.tables import ROUNDING_MARGIN_M, far_from_every_path
 

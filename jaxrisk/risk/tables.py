@@ -201,14 +201,21 @@ def far_from_every_path(ego_paths, mean, chol, valid, safety_sq, z_max):
 def _first_hit_stats(hits, num_actions):
     """alpha, beta (..., P, H) float32 from per-depth hits (..., A^(d+1), K); see module docstring."""
     horizon = len(hits)
-    alive = jnp.ones(hits[0].shape[:-2] + (1, hits[0].shape[-1]), dtype=bool)
+    num_samples = hits[0].shape[-1]
+    alive = jnp.ones(hits[0].shape[:-2] + (1, num_samples), dtype=bool)
+    # Counts of draws, exact integers in float32: the draws alive at depth d + 1 are those alive at
+    # d less those that hit at d, so only the hits are counted (the survivors were a second pass
+    # over the sample axis); dividing by K then gives the same numbers as the means.
+    alive_count = jnp.full(alive.shape[:-1], float(num_samples), jnp.float32)
     alphas, betas = [], []
     for d, hit in enumerate(hits):
         stride = num_actions ** (horizon - 1 - d)
         alive = jnp.repeat(alive, num_actions, axis=-2)  # row q inherits its parent prefix q // A
-        alphas.append(jnp.repeat(jnp.mean(hit & alive, axis=-1, dtype=jnp.float32), stride, axis=-1))
-        betas.append(jnp.repeat(jnp.mean(alive, axis=-1, dtype=jnp.float32), stride, axis=-1))
-        alive = alive & ~hit
+        alive_count = jnp.repeat(alive_count, num_actions, axis=-1)
+        hit_count = jnp.sum(hit & alive, axis=-1, dtype=jnp.float32)
+        alphas.append(jnp.repeat(hit_count / num_samples, stride, axis=-1))
+        betas.append(jnp.repeat(alive_count / num_samples, stride, axis=-1))
+        alive, alive_count = alive & ~hit, alive_count - hit_count
     return jnp.stack(alphas, axis=-1), jnp.stack(betas, axis=-1)
 
 
