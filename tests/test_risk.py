@@ -604,6 +604,45 @@ def test_far_branches_are_skipped_only_when_no_draw_can_hit():
     assert nearest(far) >= d
 
 
+def test_groups_of_ego_prefixes_no_draw_reaches_are_skipped_exactly():
+    """An agent far from every ego path in decision step 0 and, in step 1, near the continuations
+    of the ego's first action 0 only: the tables (which skip the far groups of prefixes) equal the
+    loop reference and, bit for bit, the tables with every skip test answering "near"."""
+    from jaxrisk.risk import tables
+
+    ego = ego_sequences(A, H, C_STEPS)  # step 1: sequences 0, 1 continue action 0, sequences 2, 3 action 1
+    pred = random_prediction(5)
+    mean = np.array(pred.mean)
+    mean[0, :, :C_STEPS, 1] = 60.0                              # step 0: far to the side
+    mean[0, :, C_STEPS:2 * C_STEPS] = ego[0, C_STEPS:] + [0.0, 0.3]  # step 1: on sequence 0's path
+    mean[0, :, 2 * C_STEPS:, 1] = 60.0
+    chol = np.array(pred.chol)
+    chol[0] = np.diag([0.05, 0.05])
+    pred = pred.replace(mean=jnp.asarray(mean), chol=jnp.asarray(chol))
+    mask = np.ones(N_AGENTS, bool)
+    draws = agent_branch_draws(jax.random.key(5), N_AGENTS, N_BRANCHES, K_TABLE)
+    table = build(ego, pred, mask, draws)
+    _, risk, se, surv = numpy_tables(ego, pred, mask, np.asarray(draws), RADIUS)
+    np.testing.assert_allclose(table.step_risk, risk, atol=FLOAT_TOL)
+    np.testing.assert_allclose(table.prefix_surv_prob, surv, atol=FLOAT_TOL)
+    np.testing.assert_allclose(table.step_risk_se, se, atol=FLOAT_TOL)
+    assert np.all(risk[0, :, 0] == 0) and np.all(risk[0, 2:, 1] == 0) and np.max(risk[0, :2, 1]) > 0.5
+    original = tables.far_from_every_path
+    step1 = slice(C_STEPS, 2 * C_STEPS)
+    group_far = [bool(original(jnp.asarray(ego[rows, step1]), pred.mean[0, :, step1], pred.chol[0, :, step1],
+                               pred.valid[0], RADIUS**2, jnp.max(jnp.linalg.norm(draws[0], axis=-1), axis=-1)))
+                 for rows in (slice(0, A), slice(A, 2 * A))]
+    assert group_far == [False, True]  # the case the group skip is for
+    try:
+        tables.far_from_every_path = lambda *args: jnp.bool_(False)
+        unskipped = jax.jit(tables.risk_tables.__wrapped__, static_argnames=("num_maneuvers", "decision_clocks", "horizon"))(
+            jnp.asarray(ego), pred, jnp.asarray(mask), draws, RADIUS, num_maneuvers=M, decision_clocks=C_STEPS, horizon=H)
+    finally:
+        tables.far_from_every_path = original
+    for a, b in zip(jax.tree.leaves(table), jax.tree.leaves(unskipped)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 @pytest.mark.parametrize("branches", [N_BRANCHES, 8])  # blocks of 1 and of SKIP_BLOCK = 8 branches
 def test_skipping_far_branches_changes_no_number(branches):
     """Blocks that no draw can bring near the ego are skipped; the tables equal the reference

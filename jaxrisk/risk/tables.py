@@ -133,28 +133,6 @@ def _prefix_codes(labels: jax.Array, base: int) -> jax.Array:
     return labels.astype(jnp.int32) @ place
 
 
-def _branch_window_hits(ego_paths, mean, chol, z, safety_sq, num_actions, horizon, decision_clocks):
-    """Hits of one agent branch against every distinct ego prefix, per decision step.
-
-    ego_paths (P, H*c, 2), mean (H*c, 2), chol (H*c, 2, 2), z (K, 2). Returns a tuple over depths
-    d of (A^(d+1), K) bool: draw k nears ego prefix q at some control period of step d.
-    """
-    c = decision_clocks
-    per_prefix = jax.vmap(window_hits, in_axes=(0, None, None, None, None))
-    # Static loop over depths: each depth has its own number A^(d+1) of distinct ego prefixes,
-    # taken from the first sequence of each prefix group.
-    return tuple(
-        per_prefix(
-            ego_paths[:: num_actions ** (horizon - 1 - d), d * c : (d + 1) * c],
-            mean[d * c : (d + 1) * c],
-            chol[d * c : (d + 1) * c],
-            z,
-            safety_sq,
-        )
-        for d in range(horizon)
-    )
-
-
 def ellipse_to_disk(ego_paths, pred: Prediction, along: float, across: float):
     """(ego_paths, pred) in coordinates where the near-collision ellipse of semi-axes ``along``
     (x) and ``across`` (y) is the disk of radius ``across``: x scaled by across / along. A linear
@@ -169,7 +147,9 @@ def ellipse_to_disk(ego_paths, pred: Prediction, along: float, across: float):
 
 SKIP_BLOCK = 8
 """Branches per skip test: the tables loop over blocks of this many branches of one agent and
-skip a block that no draw can bring near the ego (``far_from_every_path``)."""
+skip a block that no draw can bring near the ego (``far_from_every_path``); with Monte Carlo also
+each group of A ego prefixes of a decision step (the continuations of one shorter prefix) that no
+draw of the block can reach in that step."""
 
 ROUNDING_MARGIN_M = 1e-3
 """Slack (m) on the skip test for float32 rounding of the distances it bounds (about 1e-5 m at
@@ -198,6 +178,53 @@ def far_from_every_path(ego_paths, mean, chol, valid, safety_sq, z_max):
     return jnp.all(jnp.where(valid[None, :, None], far, True))
 
 
+# Both estimators loop over blocks of branches with lax.map (a loop, not a vmap): the loop boundary
+# materialises each depth's hits, which otherwise XLA fuses into every consumer and recomputes
+# once per deeper depth; and a cond inside it really skips the work on a block (or group of ego
+# prefixes) that cannot come near (padding and pruned branches included). The skip tests are one
+# vectorised pass before the loop: inside it, each block's small test cost a quarter of a table.
+
+
+def _sampled_hits(ego_paths, mb, lb, zb, okb, zmb, safety_sq, num_actions, horizon, decision_clocks):
+    """Monte Carlo hits of every block of branches against every distinct ego prefix.
+
+    ego_paths (P, H*c, 2); per block (NB, block, ...): means mb, Cholesky factors lb, draws zb,
+    valid okb, largest draw zmb. Returns per depth d (NB, block, A^(d+1), K) bool: draw k of a
+    branch nears ego prefix q at some control period of decision step d (its paths taken from the
+    first sequence of each prefix group). The prefixes of depth d come in A^d groups of A, the
+    continuations of one prefix of depth d - 1; a group whose step no draw of the block can reach
+    (``far_from_every_path`` on that window) is exact zeros, and a block whose every group is far
+    is not entered at all.
+    """
+    a, c = num_actions, decision_clocks
+    steps = [slice(d * c, (d + 1) * c) for d in range(horizon)]
+    groups = [(d, ego_paths[:: a ** (horizon - 1 - d)][g * a:(g + 1) * a, steps[d]])
+              for d in range(horizon) for g in range(a**d)]  # (depth, ego rows (A, c, 2))
+    test = jax.vmap(far_from_every_path, in_axes=(None, 0, 0, 0, None, 0))
+    far = jnp.stack([test(rows, mb[:, :, steps[d]], lb[:, :, steps[d]], okb, safety_sq, zmb)
+                     for d, rows in groups], axis=1)  # (NB, groups)
+    hits = jax.vmap(jax.vmap(window_hits, in_axes=(0, None, None, None, None)), in_axes=(None, 0, 0, 0, None))
+    block, num_samples = mb.shape[1], zb.shape[2]
+
+    def one_block(args):
+        m, l, z, far_groups = args
+
+        def group(k):
+            d, rows = groups[k]
+            compute = lambda: hits(rows, m[:, steps[d]], l[:, steps[d]], z, safety_sq)  # (block, A, K)
+            return jax.lax.cond(far_groups[k], lambda: jnp.zeros((block, a, num_samples), bool), compute)
+
+        def compute():
+            first = [sum(a**e for e in range(d)) for d in range(horizon)]  # index of depth d's first group
+            return tuple(jnp.concatenate([group(k) for k in range(first[d], first[d] + a**d)], axis=1)
+                         for d in range(horizon))
+
+        none = lambda: tuple(jnp.zeros((block, a ** (d + 1), num_samples), bool) for d in range(horizon))
+        return jax.lax.cond(jnp.all(far_groups), none, compute)
+
+    return jax.lax.map(one_block, (mb, lb, zb, far))
+
+
 def _first_hit_stats(hits, num_actions):
     """alpha, beta (..., P, H) float32 from per-depth hits (..., A^(d+1), K); see module docstring."""
     horizon = len(hits)
@@ -220,8 +247,8 @@ def _first_hit_stats(hits, num_actions):
 
 
 def _branch_window_measures(ego_paths, mean, chol, directions, safety_sq, num_actions, horizon, decision_clocks):
-    """Polar counterpart of ``_branch_window_hits``: per depth d, for the A^(d+1) distinct ego
-    prefixes, (mu_d with all N directions, mu_d with the even-indexed N/2), each (A^(d+1),)."""
+    """Polar counterpart of one branch's hits (``_sampled_hits``): per depth d, for the A^(d+1)
+    distinct ego prefixes, (mu_d with all N directions, mu_d with the even-indexed N/2), each (A^(d+1),)."""
     c = decision_clocks
     (bx, by), bb = polar.ray_geometry(chol, directions)
     finite_agent = polar.agent_finite(mean, chol)
@@ -240,6 +267,23 @@ def _branch_window_measures(ego_paths, mean, chol, directions, safety_sq, num_ac
             hi = jnp.concatenate([jnp.repeat(hi, num_actions, axis=0), new_hi], axis=1)
         out.append(polar.ray_sums(polar.union_measure(lo, hi)))
     return tuple(out)
+
+
+def _polar_measures(ego_paths, mb, lb, directions, okb, zmb, safety_sq, num_actions, horizon, decision_clocks):
+    """``_branch_window_measures`` of every block of branches (NB, block, ...), a block that no
+    point of the quadrature's disk brings near any ego path being exact zeros."""
+    window = functools.partial(_branch_window_measures, num_actions=num_actions, horizon=horizon,
+                               decision_clocks=decision_clocks)
+    per_block = jax.vmap(window, in_axes=(None, 0, 0, 0, None))
+    far = jax.vmap(far_from_every_path, in_axes=(None, 0, 0, 0, None, 0))(ego_paths, mb, lb, okb, safety_sq, zmb)
+
+    def block(args):
+        m, l, u, skip = args
+        compute = lambda: per_block(ego_paths, m, l, u, safety_sq)
+        none = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(compute))
+        return jax.lax.cond(skip, none, compute)
+
+    return jax.lax.map(block, (mb, lb, directions, far))
 
 
 def _per_sequence(measures, num_actions):
@@ -327,37 +371,21 @@ def risk_tables(
     labels = pred.maneuver[:, :, : periods : decision_clocks]  # (n, S, H): maneuver at d*c
     safety_sq = jnp.asarray(safety_distance, jnp.float32) ** 2
 
-    kernel = _branch_window_measures if estimator == "polar" else _branch_window_hits
-    window = functools.partial(kernel, num_actions=num_actions, horizon=horizon, decision_clocks=decision_clocks)
-    per_block = jax.vmap(window, in_axes=(None, 0, 0, 0, None))
     valid = pred.valid & agent_mask[:, None]
-    if estimator == "polar":
-        z_max = jnp.full((n, s), polar.R_MAX, jnp.float32)  # the disk the quadrature integrates over
-    else:
-        z_max = jnp.max(jnp.linalg.norm(draws, axis=-1), axis=-1)  # (n, S)
-
-    def block_hits(a):
-        m, l, z, far = a
-        compute = lambda: per_block(ego_paths, m, l, z, safety_sq)
-        none = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(compute))
-        return jax.lax.cond(far, none, compute)
-
-    # lax.map over blocks of branches (a loop, not a vmap): the loop boundary materialises each
-    # depth's hits, which otherwise XLA fuses into every consumer and recomputes once per deeper
-    # depth; and the cond inside it really skips the sampling of a block that cannot come near
-    # (padding and pruned branches included). The skip tests of all blocks are one vectorised
-    # pass before the loop: inside it each block's small test cost a quarter of a table.
     block = math.gcd(s, SKIP_BLOCK)
     blocks = lambda x: x.reshape((n * s // block, block) + x.shape[2:])
-    mb, lb, zb, okb, zmb = jax.tree.map(blocks, (mean, chol, draws, valid, z_max))
-    far = jax.vmap(far_from_every_path, in_axes=(None, 0, 0, 0, None, 0))(ego_paths, mb, lb, okb, safety_sq, zmb)
-    hits = jax.lax.map(block_hits, (mb, lb, zb, far))
-    hits = jax.tree.map(lambda x: x.reshape((n, s) + x.shape[2:]), hits)
+    per_branch = lambda x: x.reshape((n, s) + x.shape[2:])
     if estimator == "polar":
-        alpha, beta = _first_hit_measures(tuple(h[0] for h in hits), num_actions)  # (n, S, P, H)
-        alpha_half, beta_half = _first_hit_measures(tuple(h[1] for h in hits), num_actions)
+        z_max = jnp.full((n, s), polar.R_MAX, jnp.float32)  # the disk the quadrature integrates over
+        measures = _polar_measures(ego_paths, *map(blocks, (mean, chol, draws, valid, z_max)), safety_sq,
+                                   num_actions, horizon, decision_clocks)
+        alpha, beta = _first_hit_measures(tuple(per_branch(m[0]) for m in measures), num_actions)  # (n, S, P, H)
+        alpha_half, beta_half = _first_hit_measures(tuple(per_branch(m[1]) for m in measures), num_actions)
     else:
-        alpha, beta = _first_hit_stats(hits, num_actions)  # (n, S, P, H)
+        z_max = jnp.max(jnp.linalg.norm(draws, axis=-1), axis=-1)  # (n, S)
+        hits = _sampled_hits(ego_paths, *map(blocks, (mean, chol, draws, valid, z_max)), safety_sq,
+                             num_actions, horizon, decision_clocks)
+        alpha, beta = _first_hit_stats(tuple(per_branch(h) for h in hits), num_actions)  # (n, S, P, H)
 
     labels_ok = jnp.all((labels >= 0) & (labels < num_maneuvers), axis=-1)
     prob_ok = jnp.isfinite(pred.prob)
