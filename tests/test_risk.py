@@ -604,6 +604,16 @@ def test_far_branches_are_skipped_only_when_no_draw_can_hit():
     assert nearest(far) >= d
 
 
+def tables_match_reference(ego, pred, mask, draws):
+    """(tables, reference step risks) after checking the tables against the loop reference."""
+    table = build(ego, pred, mask, draws)
+    _, risk, se, surv = numpy_tables(ego, pred, mask, np.asarray(draws), RADIUS)
+    np.testing.assert_allclose(table.step_risk, risk, atol=FLOAT_TOL)
+    np.testing.assert_allclose(table.prefix_surv_prob, surv, atol=FLOAT_TOL)
+    np.testing.assert_allclose(table.step_risk_se, se, atol=FLOAT_TOL)
+    return table, risk
+
+
 def test_groups_of_ego_prefixes_no_draw_reaches_are_skipped_exactly():
     """An agent far from every ego path in decision step 0 and, in step 1, near the continuations
     of the ego's first action 0 only: the tables (which skip the far groups of prefixes) equal the
@@ -621,11 +631,7 @@ def test_groups_of_ego_prefixes_no_draw_reaches_are_skipped_exactly():
     pred = pred.replace(mean=jnp.asarray(mean), chol=jnp.asarray(chol))
     mask = np.ones(N_AGENTS, bool)
     draws = agent_branch_draws(jax.random.key(5), N_AGENTS, N_BRANCHES, K_TABLE)
-    table = build(ego, pred, mask, draws)
-    _, risk, se, surv = numpy_tables(ego, pred, mask, np.asarray(draws), RADIUS)
-    np.testing.assert_allclose(table.step_risk, risk, atol=FLOAT_TOL)
-    np.testing.assert_allclose(table.prefix_surv_prob, surv, atol=FLOAT_TOL)
-    np.testing.assert_allclose(table.step_risk_se, se, atol=FLOAT_TOL)
+    table, risk = tables_match_reference(ego, pred, mask, draws)
     assert np.all(risk[0, :, 0] == 0) and np.all(risk[0, 2:, 1] == 0) and np.max(risk[0, :2, 1]) > 0.5
     original = tables.far_from_every_path
     step1 = slice(C_STEPS, 2 * C_STEPS)
@@ -656,9 +662,5 @@ def test_skipping_far_branches_changes_no_number(branches):
     pred = pred.replace(mean=pred.mean + far)
     mask = np.ones(N_AGENTS, bool)
     draws = agent_branch_draws(jax.random.key(11), N_AGENTS, branches, K_TABLE)
-    table = build(ego, pred, mask, draws)
-    prefix, risk, se, surv = numpy_tables(ego, pred, mask, np.asarray(draws), RADIUS)
-    np.testing.assert_allclose(table.step_risk, risk, atol=FLOAT_TOL)
-    np.testing.assert_allclose(table.prefix_surv_prob, surv, atol=FLOAT_TOL)
-    np.testing.assert_allclose(table.step_risk_se, se, atol=FLOAT_TOL)
+    _, risk = tables_match_reference(ego, pred, mask, draws)
     assert np.max(risk[0]) > 0.05  # the near branches still carry risk
