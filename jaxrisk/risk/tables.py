@@ -191,15 +191,19 @@ def _sampled_hits(ego_paths, mb, lb, zb, okb, zmb, safety_sq, num_actions, horiz
     ego_paths (P, H*c, 2); per block (NB, block, ...): means mb, Cholesky factors lb, draws zb,
     valid okb, largest draw zmb. Returns per depth d (NB, block, A^(d+1), K) bool: draw k of a
     branch nears ego prefix q at some control period of decision step d (its paths taken from the
-    first sequence of each prefix group). The prefixes of depth d come in A^d groups of A, the
-    continuations of one prefix of depth d - 1; a group whose step no draw of the block can reach
-    (``far_from_every_path`` on that window) is exact zeros, and a block whose every group is far
-    is not entered at all.
+    first sequence of each prefix group). The prefixes of depth d >= 1 come in A groups, those that
+    share a first action (at H = 2 the continuations of one prefix of depth 0); a group whose step
+    no draw of the block can reach (``far_from_every_path`` on that window) is exact zeros, and a
+    block whose every group is far is not entered at all. Grouping by the first action rather than
+    by the parent keeps 1 + (H - 1) A conds per block (13 at H = 4 rather than 85), which XLA
+    compiles in seconds.
     """
     a, c = num_actions, decision_clocks
     steps = [slice(d * c, (d + 1) * c) for d in range(horizon)]
-    groups = [(d, ego_paths[:: a ** (horizon - 1 - d)][g * a:(g + 1) * a, steps[d]])
-              for d in range(horizon) for g in range(a**d)]  # (depth, ego rows (A, c, 2))
+    count = [a ** min(d, 1) for d in range(horizon)]  # groups at depth d
+    size = [a ** (d + 1) // count[d] for d in range(horizon)]  # prefixes per group
+    groups = [(d, ego_paths[:: a ** (horizon - 1 - d)][g * size[d]:(g + 1) * size[d], steps[d]])
+              for d in range(horizon) for g in range(count[d])]  # (depth, ego rows (size, c, 2))
     test = jax.vmap(far_from_every_path, in_axes=(None, 0, 0, 0, None, 0))
     far = jnp.stack([test(rows, mb[:, :, steps[d]], lb[:, :, steps[d]], okb, safety_sq, zmb)
                      for d, rows in groups], axis=1)  # (NB, groups)
@@ -211,12 +215,12 @@ def _sampled_hits(ego_paths, mb, lb, zb, okb, zmb, safety_sq, num_actions, horiz
 
         def group(k):
             d, rows = groups[k]
-            compute = lambda: hits(rows, m[:, steps[d]], l[:, steps[d]], z, safety_sq)  # (block, A, K)
-            return jax.lax.cond(far_groups[k], lambda: jnp.zeros((block, a, num_samples), bool), compute)
+            compute = lambda: hits(rows, m[:, steps[d]], l[:, steps[d]], z, safety_sq)  # (block, size, K)
+            return jax.lax.cond(far_groups[k], lambda: jnp.zeros((block, size[d], num_samples), bool), compute)
 
         def compute():
-            first = [sum(a**e for e in range(d)) for d in range(horizon)]  # index of depth d's first group
-            return tuple(jnp.concatenate([group(k) for k in range(first[d], first[d] + a**d)], axis=1)
+            first = [sum(count[:d]) for d in range(horizon)]  # index of depth d's first group
+            return tuple(jnp.concatenate([group(k) for k in range(first[d], first[d] + count[d])], axis=1)
                          for d in range(horizon))
 
         none = lambda: tuple(jnp.zeros((block, a ** (d + 1), num_samples), bool) for d in range(horizon))
