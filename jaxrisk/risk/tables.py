@@ -148,8 +148,8 @@ def ellipse_to_disk(ego_paths, pred: Prediction, along: float, across: float):
 SKIP_BLOCK = 8
 """Branches per skip test: the tables loop over blocks of this many branches of one agent and
 skip a block that no draw can bring near the ego (``far_from_every_path``); with Monte Carlo also
-each group of A ego prefixes of a decision step (the continuations of one shorter prefix) that no
-draw of the block can reach in that step."""
+each group of a decision step's ego prefixes that share a first action, where no draw of the block
+can reach them in that step (``_sampled_hits``)."""
 
 ROUNDING_MARGIN_M = 1e-3
 """Slack (m) on the skip test for float32 rounding of the distances it bounds (about 1e-5 m at
