@@ -325,6 +325,37 @@ def test_terminal_outcome_sums_change_no_search(n, H, seed, epsilon, delta):
     assert fast.pruned_mass == slow.pruned_mass
 
 
+def summed_outcomes(problem, node, action):
+    """``terminal_outcome_sums`` through the generic methods: ``outcomes``' probabilities and
+    children, each child's ``risk`` and ``heuristic``, summed left to right from 0.0."""
+    kids = [(p, child) for p, child in problem.outcomes(node, action) if p > 0.0]
+    total = sum(p for p, _ in kids)
+    return (len(kids), max(0.0, 1.0 - total), sum(p * problem.risk(c) for p, c in kids),
+            sum(p * problem.heuristic(c) for p, c in kids))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 3), st.integers(1, 3), st.integers(0, 2**31 - 1), st.sampled_from([0.0, 1e-3, 0.05]),
+       st.booleans())
+def test_compiled_terminal_sums_equal_the_enumeration_everywhere(n, H, seed, epsilon, mask_one):
+    """Every node at depth H - 1 and every action: the compiled sums (``vehicle._leaf_sums``) are
+    the generic enumeration's bit for bit, and so is the pruned mass after each call (a search
+    reads only some of these nodes; here all of them, masked agents and certain hits included)."""
+    rng = np.random.default_rng(seed)
+    model = BranchModel(rng, n, len(COSTS), 3, H, masked=(0,) if mask_one and n > 1 else (),
+                        certain_hits=bool(seed % 2))
+    kwargs = dict(action_costs=COSTS, decision_s=DECISION_S, goal_s=model.ego_s0 + 0.75 * H * V_MAX * DECISION_S,
+                  max_speed=V_MAX, num_maneuvers=3, epsilon=epsilon)
+    fast, slow = VehicleProblem(model.tables(), **kwargs), VehicleProblem(model.tables(), **kwargs)
+    d, A = H - 1, len(COSTS)
+    for e in range(A ** d):
+        for g in itertools.product(range(3 ** d), repeat=n):
+            for action in range(A):
+                node = (d, e, g)
+                assert fast.terminal_outcome_sums(node, action) == summed_outcomes(slow, node, action)
+                assert fast.pruned_mass == slow.pruned_mass
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_solve_piece_falls_back_on_the_safest_action(seed):
     """Where RAO* finds no policy within the bound, ``planner.fallback = 'safest'`` hands the loop

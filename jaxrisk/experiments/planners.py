@@ -32,7 +32,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol, runtime_checkable
 
-import jax
 
 from ..planner.problem import safest_action
 from ..planner.registry import solve
@@ -95,8 +94,7 @@ def solve_piece(tables: PlanningTables, count: int, job: SearchJob) -> list[Plan
     """Search rows 0..count-1 of a piece with the job's solver. Module-level, so worker
     processes can run it."""
     out = []
-    for r in range(count):
-        problem = VehicleProblem(jax.tree.map(lambda x: x[r], tables), **job.problem_args)
+    for problem in VehicleProblem.piece(tables, count, **job.problem_args):
         res = solve(problem, job.risk_bound, job.solver, **job.options)
         feasible, action, ms = res.feasible and res.action is not None, res.action, res.wall_time_s * 1e3
         if not feasible:

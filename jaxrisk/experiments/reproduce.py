@@ -25,6 +25,7 @@ closed-loop sweeps chunk by chunk instead of starting over):
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import shutil
 import time
@@ -112,6 +113,14 @@ def _reuse_rows(src: Path, dst: Path, rows: list[str]) -> None:
             shutil.copytree(have, want)
 
 
+def _release() -> None:
+    """Drop the compiled programs and traces held in memory between stages that share few of
+    them (the persistent compilation cache keeps them on disk). Every stage's programs kept made
+    the process grow through the run, to 3.4-3.8 GB by the refinement."""
+    jax.clear_caches()
+    gc.collect()
+
+
 def _step(title: str):
     print(f"== {title}", flush=True)
     return time.perf_counter()
@@ -187,6 +196,7 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
                        resume=True, backend=backend)
         shutil.copyfile(out / sweep_dir / "risk_sweep.png", figures_dir / f"{sweep_dir}.png")
         timings[sweep_dir] = time.perf_counter() - t0
+        _release()
 
     t0 = _step("planning-time profile (Fig. 7)")
     grid = settings.profile
@@ -194,6 +204,7 @@ def reproduce(out: Path, trials: int | None = None, quick: bool = False,
                 config="lane_change")
     shutil.copyfile(out / "profile" / "planning_time.png", figures_dir / "planning_time.png")
     timings["profile"] = time.perf_counter() - t0
+    _release()
 
     t0 = _step("tube refinement and real lane changes")
     run_refine_report(out / "refine", figures_dir, quick=settings.refine_quick, demos_dir=out)

@@ -36,6 +36,7 @@ import itertools
 
 import jax
 import jax.numpy as jnp
+import numba
 import numpy as np
 from flax import struct
 
@@ -105,6 +106,137 @@ def make_planning_tables(scenario: Scenario, horizon: int, clocks: int, batched:
     return jax.jit(build_batch if batched else build)
 
 
+@numba.njit(cache=True)
+def _leaf_sums(cond, safe, q, g, eps, h):
+    """``VehicleProblem.terminal_outcome_sums`` of the node with label codes ``g`` (n ints) after ego
+    prefix ``q``: cond, safe (n, Q, G, M) float64 (the step's ``_cond`` and ``_safe``), h the
+    children's heuristic. Returns (count, missing, sum p r, sum p h, 1 - kept), count -1 where no
+    joint outcome is kept.
+
+    ``outcomes``' enumeration, compiled: depth first over the agents (agent 0's label most
+    significant), a partial joint outcome dropped, with all its continuations, where an agent's
+    label has probability 0 or the product falls below eps. The products run agent by agent from
+    1.0 and the sums left to right from 0.0, the Python enumeration's IEEE operations in its order
+    (numba without fastmath keeps them), so the results are its bit for bit."""
+    n, m = cond.shape[0], cond.shape[3]
+    kept_p = np.empty(m ** n)
+    kept_s = np.empty(m ** n)
+    label = np.empty(n, np.int64)
+    prob = np.empty(n + 1)
+    safety = np.empty(n + 1)
+    prob[0], safety[0], label[0] = 1.0, 1.0, -1
+    count, j = 0, 0
+    while j >= 0:
+        label[j] += 1
+        if label[j] >= m:
+            j -= 1
+            continue
+        c = cond[j, q, g[j], label[j]]
+        p = prob[j] * c
+        if not (c > 0.0 and p >= eps):
+            continue
+        t = safety[j] * safe[j, q, g[j], label[j]]
+        if j == n - 1:
+            kept_p[count], kept_s[count] = p, t
+            count += 1
+        else:
+            prob[j + 1], safety[j + 1] = p, t
+            j += 1
+            label[j] = -1
+    kept = 0.0
+    for i in range(count):
+        kept += kept_p[i]
+    if not kept > 0.0:
+        return -1, 1.0, 0.0, 0.0, 0.0
+    positive, total, weighted, value = 0, 0.0, 0.0, 0.0
+    for i in range(count):
+        p = kept_p[i] / kept
+        if p > 0.0:
+            positive += 1
+            total += p
+            weighted += p * (1.0 - kept_s[i])
+            value += p * h
+    missing = 1.0 - total
+    return positive, (missing if missing > 0.0 else 0.0), weighted, value, 1.0 - kept
+
+
+class _Prepared:
+    """``VehicleProblem``'s construction for the first ``count`` rows of tables with a leading trial
+    axis: the checks and the per-step arrays (float64), computed for all rows at once with the
+    same elementwise operations (and sums over the last axis) as for one, then ``fill`` hands a
+    problem its row."""
+
+    def __init__(self, tables: PlanningTables, count: int, *, action_costs, decision_s: float, goal_s: float,
+                 max_speed: float, num_maneuvers: int, epsilon: float):
+        r = tables.risk
+        rows = slice(0, count)
+        step_risk = np.asarray(r.step_risk, np.float64)[rows]
+        surv = np.asarray(r.prefix_surv_prob, np.float64)[rows]
+        _, n, P, H, codes = step_risk.shape
+        A, M = len(action_costs), int(num_maneuvers)
+        ego_s = np.asarray(tables.ego_s, np.float64)[rows]
+        valid = np.asarray(tables.valid_actions, bool)[rows]
+        ego_s0 = np.asarray(tables.ego_s0, np.float64)[rows]
+        if A ** H != P or M ** H != codes or surv.shape != step_risk.shape:
+            raise ValueError(f"tables of shape {step_risk.shape[1:]} do not match A={A} actions and "
+                             f"M={M} maneuvers at H={H}, or prefix_surv_prob is {surv.shape[1:]}")
+        if ego_s.shape[1:] != (P, H) or valid.shape[1:] != (A,):
+            raise ValueError(f"ego_s {ego_s.shape[1:]} must be (P, H) = {(P, H)} and valid_actions "
+                             f"{valid.shape[1:]} must be (A,) = {(A,)}")
+        if not (np.all(np.isfinite(step_risk)) and np.all(np.isfinite(surv)) and np.all(np.isfinite(ego_s))
+                and np.all(np.isfinite(ego_s0))):
+            raise ValueError("planning tables contain NaN or inf (step_risk, prefix_surv_prob or ego_s)")
+        if np.any((step_risk < 0) | (step_risk > 1)) or np.any(surv < 0):
+            raise ValueError("step_risk must lie in [0, 1] and prefix_surv_prob be >= 0")
+        if not 0.0 <= epsilon < 1.0:
+            raise ValueError(f"epsilon must be in [0, 1), got {epsilon}")
+        if decision_s <= 0 or max_speed <= 0 or min(action_costs) <= 0:
+            raise ValueError("decision_s, max_speed and every action cost must be > 0")
+        self.n, self.P, self.H, self.A, self.M = n, P, H, A, M
+        self.epsilon = float(epsilon)
+        self.costs = tuple(float(c) * decision_s for c in action_costs)
+        self.decision_s = float(decision_s)
+        self.min_rate = float(min(action_costs))
+        self.goal_s, self.v_max = float(goal_s), float(max_speed)
+        self.ego_s0 = ego_s0.tolist()
+        self.valid = valid.tolist()
+        self.prediction_pruned_mass = np.asarray(r.pruned_mass, np.float64)[rows]
+        self.bad_input = np.asarray(r.bad_input, bool)[rows]
+        # Per step d, indexed by the ego prefix q of length d+1 (its first full sequence is
+        # q * A^(H-1-d)) and the agent's parent code g at depth d-1: arrays (B, n, A^(d+1), M^d, M).
+        self.cond, self.safe = [], []
+        for d in range(H):
+            prefixes = slice(None, None, A ** (H - 1 - d))
+            shape = (count, n, A ** (d + 1), M ** d, M)
+            w = surv[:, :, prefixes, d, : M ** (d + 1)].reshape(shape)
+            total = w.sum(axis=-1, keepdims=True)
+            self.cond.append(np.divide(w, total, out=np.zeros_like(w), where=total > 0))
+            self.safe.append(1.0 - step_risk[:, :, prefixes, d, : M ** (d + 1)].reshape(shape))
+        # Heuristic per node depth d and ego prefix e (A^d of them).
+        self.heuristic = []
+        for d in range(H + 1):
+            at = ego_s0[:, None] if d == 0 else ego_s[:, :: A ** (H - d), d - 1]
+            to_go = np.maximum(0.0, self.goal_s - at) / self.v_max
+            self.heuristic.append((self.min_rate * np.maximum((H - d) * self.decision_s, to_go)).tolist())
+
+    def fill(self, problem: VehicleProblem, b: int) -> None:
+        """Make ``problem`` the one of row b."""
+        for name in ("n", "P", "H", "A", "M", "epsilon", "costs", "decision_s", "min_rate", "goal_s", "v_max"):
+            setattr(problem, name, getattr(self, name))
+        problem.ego_s0 = self.ego_s0[b]
+        problem.root = (0, 0, (0,) * self.n)
+        problem._root_actions = tuple(a for a in range(self.A) if self.valid[b][a])
+        problem._all_actions = tuple(range(self.A))
+        problem.pruned_mass = 0.0
+        problem.prediction_pruned_mass = self.prediction_pruned_mass[b]
+        problem.bad_input = self.bad_input[b]
+        problem._cond = [c[b] for c in self.cond]
+        problem._safe = [s[b] for s in self.safe]
+        problem._heuristic = [h[b] for h in self.heuristic]
+        problem._children = {}
+        problem._risk = {}
+
+
 class VehicleProblem:
     """``search.CCProblem`` over one trial's host-side ``PlanningTables`` (numpy arrays).
 
@@ -125,60 +257,24 @@ class VehicleProblem:
 
     def __init__(self, tables: PlanningTables, *, action_costs, decision_s: float, goal_s: float,
                  max_speed: float, num_maneuvers: int, epsilon: float):
-        r = tables.risk
-        step_risk = np.asarray(r.step_risk, np.float64)
-        surv = np.asarray(r.prefix_surv_prob, np.float64)
-        self.n, self.P, self.H, codes = step_risk.shape
-        self.A, self.M = len(action_costs), int(num_maneuvers)
-        ego_s = np.asarray(tables.ego_s, np.float64)
-        valid = np.asarray(tables.valid_actions, bool)
-        if self.A ** self.H != self.P or self.M ** self.H != codes or surv.shape != step_risk.shape:
-            raise ValueError(f"tables of shape {step_risk.shape} do not match A={self.A} actions and "
-                             f"M={self.M} maneuvers at H={self.H}, or prefix_surv_prob is {surv.shape}")
-        if ego_s.shape != (self.P, self.H) or valid.shape != (self.A,):
-            raise ValueError(f"ego_s {ego_s.shape} must be (P, H) = {(self.P, self.H)} and valid_actions "
-                             f"{valid.shape} must be (A,) = {(self.A,)}")
-        if not (np.all(np.isfinite(step_risk)) and np.all(np.isfinite(surv)) and np.all(np.isfinite(ego_s))
-                and np.isfinite(float(tables.ego_s0))):
-            raise ValueError("planning tables contain NaN or inf (step_risk, prefix_surv_prob or ego_s)")
-        if np.any((step_risk < 0) | (step_risk > 1)) or np.any(surv < 0):
-            raise ValueError("step_risk must lie in [0, 1] and prefix_surv_prob be >= 0")
-        if not 0.0 <= epsilon < 1.0:
-            raise ValueError(f"epsilon must be in [0, 1), got {epsilon}")
-        if decision_s <= 0 or max_speed <= 0 or min(action_costs) <= 0:
-            raise ValueError("decision_s, max_speed and every action cost must be > 0")
+        prepared = _Prepared(jax.tree.map(lambda x: np.asarray(x)[None], tables), 1, action_costs=action_costs,
+                             decision_s=decision_s, goal_s=goal_s, max_speed=max_speed,
+                             num_maneuvers=num_maneuvers, epsilon=epsilon)
+        prepared.fill(self, 0)
 
-        self.epsilon = float(epsilon)
-        self.costs = tuple(float(c) * decision_s for c in action_costs)
-        self.decision_s = float(decision_s)
-        self.min_rate = float(min(action_costs))
-        self.goal_s, self.v_max = float(goal_s), float(max_speed)
-        self.ego_s0 = float(tables.ego_s0)
-        self.root = (0, 0, (0,) * self.n)
-        self._root_actions = tuple(a for a in range(self.A) if valid[a])
-        self._all_actions = tuple(range(self.A))
-        self.pruned_mass = 0.0
-        self.prediction_pruned_mass = np.asarray(r.pruned_mass, np.float64)
-        self.bad_input = np.asarray(r.bad_input, bool)
-
-        # Per step d, indexed by the ego prefix q of length d+1 (its first full sequence is
-        # q * A^(H-1-d)) and the agent's parent code g at depth d-1: arrays (n, A^(d+1), M^d, M).
-        self._cond, self._safe = [], []
-        for d in range(self.H):
-            rows = slice(None, None, self.A ** (self.H - 1 - d))
-            shape = (self.n, self.A ** (d + 1), self.M ** d, self.M)
-            w = surv[:, rows, d, : self.M ** (d + 1)].reshape(shape)
-            total = w.sum(axis=-1, keepdims=True)
-            self._cond.append(np.divide(w, total, out=np.zeros_like(w), where=total > 0))
-            self._safe.append(1.0 - step_risk[:, rows, d, : self.M ** (d + 1)].reshape(shape))
-        # Heuristic per node depth d and ego prefix e (A^d of them).
-        self._heuristic = []
-        for d in range(self.H + 1):
-            s = np.array([self.ego_s0]) if d == 0 else ego_s[:: self.A ** (self.H - d), d - 1]
-            to_go = np.maximum(0.0, self.goal_s - s) / self.v_max
-            self._heuristic.append((self.min_rate * np.maximum((self.H - d) * self.decision_s, to_go)).tolist())
-        self._children = {}
-        self._risk = {}
+    @classmethod
+    def piece(cls, tables: PlanningTables, count: int, **args) -> list[VehicleProblem]:
+        """The problems of rows 0..count-1 of a piece's tables (a leading trial axis), the same as
+        ``cls(row's tables, **args)`` each: the tables are checked and turned into the per-step
+        arrays in one vectorised pass over the rows (per trial, NumPy's per-call cost on small
+        arrays made construction a third of a lane-change search)."""
+        prepared = _Prepared(tables, count, **args)
+        problems = []
+        for b in range(count):
+            problem = cls.__new__(cls)
+            prepared.fill(problem, b)
+            problems.append(problem)
+        return problems
 
     def actions(self, node):
         d = node[0]
@@ -224,30 +320,18 @@ class VehicleProblem:
         enumeration without building the children, their risks summed as ``risk`` would give them
         (1 - the product of the agents' no-near-collision factors) and their common heuristic.
         The ``epsilon`` pruning and ``pruned_mass`` are ``outcomes``'; the float operations are
-        the same, in the same order (tests/test_vehicle.py checks the searches agree bit for bit)."""
+        the same, in the same order (compiled: :func:`_leaf_sums`; tests/test_vehicle.py checks the
+        searches agree bit for bit)."""
         d, e, g = node
         if d + 1 < self.H:
             return None
         q = e * self.A + action
-        eps = self.epsilon
-        partial = [(1.0, 1.0)]
-        for j in range(self.n):
-            kids = self._agent_children(d, q, j, g[j])
-            partial = [(p * c, s * t) for p, s in partial for _, c, t in kids if p * c >= eps]
-        kept = sum(p for p, _ in partial)
-        if kept <= 0.0:
+        count, missing, weighted, value, unkept = _leaf_sums(self._cond[d], self._safe[d], q, g, self.epsilon,
+                                                             self._heuristic[d + 1][q])
+        if count < 0:
             return 0, 1.0, 0.0, 0.0
-        self.pruned_mass = max(self.pruned_mass, 1.0 - kept)
-        h = self._heuristic[d + 1][q]
-        count, total, weighted, value = 0, 0, 0.0, 0.0
-        for p, s in partial:
-            p = p / kept
-            if p > 0.0:
-                count += 1
-                total += p
-                weighted += p * (1.0 - s)
-                value += p * h
-        return count, max(0.0, 1.0 - total), weighted, value
+        self.pruned_mass = max(self.pruned_mass, unkept)
+        return count, missing, weighted, value
 
     def cost(self, node, action):
         return self.costs[action]
