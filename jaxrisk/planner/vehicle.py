@@ -160,6 +160,13 @@ def _leaf_sums(cond, safe, q, g, eps, h):
     return positive, (missing if missing > 0.0 else 0.0), weighted, value, 1.0 - kept
 
 
+def warm_leaf_sums(num_agents: int, num_maneuvers: int) -> None:
+    """Load (or compile) :func:`_leaf_sums` for ``num_agents`` agents before anything is timed: numba
+    types a call on its first use, about 0.4 s with its code cached on disk (1-2 s to compile)."""
+    zeros = np.zeros((num_agents, 1, 1, num_maneuvers))
+    _leaf_sums(zeros, zeros, 0, (0,) * num_agents, 1e-4, 0.0)
+
+
 class _Prepared:
     """``VehicleProblem``'s construction for the first ``count`` rows of tables with a leading trial
     axis: the checks and the per-step arrays (float64), computed for all rows at once with the
@@ -266,8 +273,9 @@ class VehicleProblem:
     def piece(cls, tables: PlanningTables, count: int, **args) -> list[VehicleProblem]:
         """The problems of rows 0..count-1 of a piece's tables (a leading trial axis), the same as
         ``cls(row's tables, **args)`` each: the tables are checked and turned into the per-step
-        arrays in one vectorised pass over the rows (per trial, NumPy's per-call cost on small
-        arrays made construction a third of a lane-change search)."""
+        arrays in one vectorised pass over the rows (one trial at a time, NumPy's per-call cost on
+        small arrays made construction about 80 us, a third of a lane-change search once its sums
+        were compiled; about 30 us a trial here)."""
         prepared = _Prepared(tables, count, **args)
         problems = []
         for b in range(count):
