@@ -46,7 +46,8 @@ def law_deviation(cfg, law, headway, horizon):
 
     def leader(pos, speed, v, e, i, valid, y0, x0, v0, onset, offset):
         gaps = pos[:, 0] - (x0 + v0 * i * h_sub + e)
-        lanes = (jnp.abs(pos[:, 1] - y0) < half) | ((i * h_sub >= onset * dt) & (jnp.abs(pos[:, 1] - y0 - offset) < half))
+        entered = (i * h_sub >= onset * dt) & (jnp.abs(pos[:, 1] - y0 - offset) < half)
+        lanes = (jnp.abs(pos[:, 1] - y0) < half) | entered
         bumper = jnp.where(valid & lanes & (gaps > 0), gaps - w.vehicle_length_m, 1e6)
         j = jnp.argmin(bumper)
         return bumper[j], jnp.where(bumper[j] < 1e6, speed[j], v)
@@ -123,8 +124,8 @@ def main():
             onset.append(start), offset.append(off), label.append(maneuver[n]), ok.append(valid[n])
     obs, future, label = np.array(obs), np.array(future), np.array(label)
     resid, dev, _, _ = lo._residuals(lib, obs, future, label, None)
-    args_j = (jnp.asarray(obs, jnp.float32), None, jnp.asarray(np.array(ok)), None,
-              jnp.asarray(np.array(offset), jnp.float32))
+    obs_j, ok_j = jnp.asarray(obs, jnp.float32), jnp.asarray(np.array(ok))
+    offset_j = jnp.asarray(np.array(offset), jnp.float32)
     # What the perfect information is worth: the others held at their newest speed and lateral
     # offset (what a predictor that does not predict them sees), and the target lane attended only
     # where the window already shows the move (the traffic model's gate).
@@ -137,14 +138,14 @@ def main():
                 "others at their newest speed, true onset": (held, np.array(onset)),
                 "true others, onset only once seen": (true_others, onset_seen)}
     errors = {"newest-speed line": resid[:, -1], "fitted linear (line + gain)": (resid - dev @ gain)[:, -1]}
+    headways = [float(x) for x in args.headways.split(",")]
     for name, law in LAWS.items():
-        for headway in (float(x) for x in args.headways.split(",")):
+        for headway in headways:
             run = law_deviation(cfg, law, headway, h)
-            for variant, (oth, start) in variants.items():
-                if variant != "true others and onset" and headway != float(args.headways.split(",")[-1]):
-                    continue
-                deviation = np.asarray(run(args_j[0], jnp.asarray(oth, jnp.float32), args_j[2],
-                                           jnp.asarray(start, jnp.float32), args_j[4]), np.float64)
+            # every headway with perfect information; the other variants at the last headway only
+            for variant, (oth, start) in (variants.items() if headway == headways[-1] else list(variants.items())[:1]):
+                deviation = np.asarray(run(obs_j, jnp.asarray(oth, jnp.float32), ok_j, jnp.asarray(start, jnp.float32),
+                                           offset_j), np.float64)
                 errors[f"line + {name} law, T = {headway} s, {variant}"] = (resid - deviation)[:, -1]
 
     table = {key: {lib.names[m]: float(np.abs(err[label == m]).mean()) for m in range(lib.num_maneuvers)}
@@ -156,7 +157,8 @@ def main():
     for key, row in table.items():
         print(f"{key:72s}" + "".join(f"{row[c]:14.3f}" for c in cols))
     print(f"machine: {machine()}; {time.perf_counter() - t_start:.0f} s")
-    write_json(args.json, {"config": args.config, "windows": int(len(label)), "horizon_s": h * cfg.world.control_period_s,
+    write_json(args.json, {"config": args.config, "windows": int(len(label)),
+                           "horizon_s": h * cfg.world.control_period_s,
                            "mean_abs_along_error_m": table, "machine": machine()})
 
 

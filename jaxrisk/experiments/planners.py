@@ -32,7 +32,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol, runtime_checkable
 
-
 from ..planner.problem import safest_action
 from ..planner.registry import solve
 from ..planner.vehicle import PlanningTables, VehicleProblem

@@ -178,6 +178,13 @@ def far_from_every_path(ego_paths, mean, chol, valid, safety_sq, z_max):
     return jnp.all(jnp.where(valid[None, :, None], far, True))
 
 
+def blocks_far(ego_paths, mean, chol, valid, safety_sq, z_max):
+    """``far_from_every_path`` of every block of branches (NB, block, ...) against the same ego
+    paths: (NB,) bool."""
+    per_block = jax.vmap(far_from_every_path, in_axes=(None, 0, 0, 0, None, 0))
+    return per_block(ego_paths, mean, chol, valid, safety_sq, z_max)
+
+
 # Both estimators loop over blocks of branches with lax.map (a loop, not a vmap): the loop boundary
 # materialises each depth's hits, which otherwise XLA fuses into every consumer and recomputes
 # once per deeper depth; and a cond inside it really skips the work on a block (or group of ego
@@ -204,8 +211,7 @@ def _sampled_hits(ego_paths, mb, lb, zb, okb, zmb, safety_sq, num_actions, horiz
     size = [a ** (d + 1) // count[d] for d in range(horizon)]  # prefixes per group
     groups = [(d, ego_paths[:: a ** (horizon - 1 - d)][g * size[d]:(g + 1) * size[d], steps[d]])
               for d in range(horizon) for g in range(count[d])]  # (depth, ego rows (size, c, 2))
-    test = jax.vmap(far_from_every_path, in_axes=(None, 0, 0, 0, None, 0))
-    far = jnp.stack([test(rows, mb[:, :, steps[d]], lb[:, :, steps[d]], okb, safety_sq, zmb)
+    far = jnp.stack([blocks_far(rows, mb[:, :, steps[d]], lb[:, :, steps[d]], okb, safety_sq, zmb)
                      for d, rows in groups], axis=1)  # (NB, groups)
     hits = jax.vmap(jax.vmap(window_hits, in_axes=(0, None, None, None, None)), in_axes=(None, 0, 0, 0, None))
     block, num_samples = mb.shape[1], zb.shape[2]
@@ -279,7 +285,7 @@ def _polar_measures(ego_paths, mb, lb, directions, okb, zmb, safety_sq, num_acti
     window = functools.partial(_branch_window_measures, num_actions=num_actions, horizon=horizon,
                                decision_clocks=decision_clocks)
     per_block = jax.vmap(window, in_axes=(None, 0, 0, 0, None))
-    far = jax.vmap(far_from_every_path, in_axes=(None, 0, 0, 0, None, 0))(ego_paths, mb, lb, okb, safety_sq, zmb)
+    far = blocks_far(ego_paths, mb, lb, okb, safety_sq, zmb)
 
     def block(args):
         m, l, u, skip = args
