@@ -356,6 +356,38 @@ def test_compiled_terminal_sums_equal_the_enumeration_everywhere(n, H, seed, eps
                 assert fast.pruned_mass == slow.pruned_mass
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 3), st.integers(1, 3), st.integers(0, 2**31 - 1), st.sampled_from([0.0, 1e-3, 0.05]),
+       st.sampled_from([1e-9, 0.001, 1.0]), st.sampled_from([0.0, 0.75, 2.0]))
+def test_riskless_tables_are_planned_without_search(n, H, seed, epsilon, delta, goal_steps):
+    """Where no step risk is positive, ``riskless_action`` is the first action RAO* and the exact
+    solver choose (every node risk is 0, so the cheapest policy is optimal at any bound), exact ties
+    included: actions 0 and 1 cost the same and, in some cases, advance the ego alike, and a goal
+    already reached (``goal_steps`` 0) makes every leaf worth 0. ``solve_piece`` then runs no search.
+    One positive step risk anywhere and there is no shortcut. (At a bound of exactly 0 the search
+    can call such a problem infeasible: the renormalised outcome probabilities of a pruned AND node
+    sum to 1 - 1e-16, and the residue counts as failure; the shortcut's execution risk 0 is exact.)"""
+    rng = np.random.default_rng(seed)
+    model = BranchModel(rng, n, 3, 3, H)
+    model.agents = [(labels, prob, [h * 0.0 for h in hazard]) for labels, prob, hazard in model.agents]
+    if seed % 2:
+        model.ego_step = [np.repeat(step[::3], 3) for step in model.ego_step]  # actions 0, 1, 2 advance alike
+    costs = (1.0, 1.0, 1.2)
+    args = dict(action_costs=costs, decision_s=DECISION_S, goal_s=model.ego_s0 + goal_steps * H * V_MAX * DECISION_S,
+                max_speed=V_MAX, num_maneuvers=3, epsilon=epsilon)
+    tables = model.tables()
+    problem = VehicleProblem(tables, **args)
+    searched, exact = rao_star(VehicleProblem(tables, **args), delta), solve(VehicleProblem(tables, **args), delta, "exact")
+    assert problem.riskless_action == searched.action == exact.action
+    assert searched.exec_risk == pytest.approx(0.0, abs=PROB_TOL)
+    [out] = solve_piece(jax.tree.map(lambda x: np.asarray(x)[None], tables), 1, SearchJob(args, delta, "rao_star", {}, "safest"))
+    assert out == (True, searched.action, 0.0, 0.0, 0, 0.0)
+    j = int(rng.integers(n))
+    labels, prob, hazard = model.agents[j]
+    hazard[H - 1][0, -1] = 1e-9
+    assert VehicleProblem(model.tables(), **args).riskless_action is None
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_solve_piece_falls_back_on_the_safest_action(seed):
     """Where RAO* finds no policy within the bound, ``planner.fallback = 'safest'`` hands the loop

@@ -59,7 +59,10 @@ class PlanOutcome(NamedTuple):
     """One trial's plan: feasible (a policy within the bound was found), action (index into
     ``ego.actions``; when not feasible, the planner's own fallback, or None for the scenario's
     ``Scenario.fallback_action``), exec_risk (the policy's execution risk, the claim the sweep reports),
-    search_ms (wall time), nodes_expanded, pruned_mass (joint branch mass dropped by epsilon)."""
+    search_ms (wall time), nodes_expanded, pruned_mass (joint branch mass dropped by epsilon at
+    the AND nodes the search generated). Where no step risk is positive the optimal policy needs no
+    search (``VehicleProblem.riskless_action``): exec_risk, search_ms, nodes_expanded and
+    pruned_mass are then 0."""
 
     feasible: bool
     action: int | None
@@ -94,6 +97,9 @@ def solve_piece(tables: PlanningTables, count: int, job: SearchJob) -> list[Plan
     processes can run it."""
     out = []
     for problem in VehicleProblem.piece(tables, count, **job.problem_args):
+        if problem.riskless_action is not None:  # every node risk 0: the cheapest policy, no search
+            out.append(PlanOutcome(True, problem.riskless_action, 0.0, 0.0, 0, 0.0))
+            continue
         res = solve(problem, job.risk_bound, job.solver, **job.options)
         feasible, action, ms = res.feasible and res.action is not None, res.action, res.wall_time_s * 1e3
         if not feasible:

@@ -220,11 +220,26 @@ class _Prepared:
             self.cond.append(np.divide(w, total, out=np.zeros_like(w), where=total > 0))
             self.safe.append(1.0 - step_risk[:, :, prefixes, d, : M ** (d + 1)].reshape(shape))
         # Heuristic per node depth d and ego prefix e (A^d of them).
-        self.heuristic = []
+        heuristic = []
         for d in range(H + 1):
             at = ego_s0[:, None] if d == 0 else ego_s[:, :: A ** (H - d), d - 1]
             to_go = np.maximum(0.0, self.goal_s - at) / self.v_max
-            self.heuristic.append((self.min_rate * np.maximum((H - d) * self.decision_s, to_go)).tolist())
+            heuristic.append(self.min_rate * np.maximum((H - d) * self.decision_s, to_go))
+        self.heuristic = [h.tolist() for h in heuristic]
+        self.riskless_action = self._riskless_actions(step_risk, valid, heuristic[H])
+
+    def _riskless_actions(self, step_risk, valid, leaf_heuristic) -> list[int | None]:
+        """Per row, the first action of the cheapest ego sequence where no step risk is positive
+        (None elsewhere). There every node risk is 0, so no policy's execution risk exceeds any
+        bound, and since costs and leaf values depend on the ego's actions alone the optimum is the
+        open-loop sequence of least ``sum of action costs + leaf heuristic``, ties to the earlier
+        action (RAO*'s and the exact solver's order)."""
+        riskless = ~np.any(step_risk.reshape(len(step_risk), -1) > 0.0, axis=1)
+        seqs = action_sequences(self.A, self.H)
+        total = np.asarray(self.costs)[seqs].sum(axis=1) + leaf_heuristic  # (rows, P)
+        first = total.reshape(len(total), self.A, -1).min(axis=2)  # (rows, A)
+        best = np.argmin(np.where(valid, first, np.inf), axis=1)
+        return [int(a) if ok and valid[b].any() else None for b, (ok, a) in enumerate(zip(riskless, best))]
 
     def fill(self, problem: VehicleProblem, b: int) -> None:
         """Make ``problem`` the one of row b."""
@@ -240,6 +255,7 @@ class _Prepared:
         problem._cond = [c[b] for c in self.cond]
         problem._safe = [s[b] for s in self.safe]
         problem._heuristic = [h[b] for h in self.heuristic]
+        problem.riskless_action = self.riskless_action[b]
         problem._children = {}
         problem._risk = {}
 
@@ -259,7 +275,8 @@ class VehicleProblem:
     the epsilon pruning at any AND node generated so far), ``prediction_pruned_mass`` (n,)
     (the recognizer's pruned mass, renormalised away by the conditional probabilities),
     ``bad_input`` (n,) bool (``RiskTable.bad_input``: those agents' risks use the conservative
-    fallbacks of ``risk.tables``).
+    fallbacks of ``risk.tables``), ``riskless_action`` (where no step risk is positive, the first
+    action of the optimal policy, which needs no search; None elsewhere).
     """
 
     def __init__(self, tables: PlanningTables, *, action_costs, decision_s: float, goal_s: float,
