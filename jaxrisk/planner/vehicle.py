@@ -40,8 +40,7 @@ import numba
 import numpy as np
 from flax import struct
 
-from ..intent.predict import Branches, FutureTables
-from ..risk.tables import RiskTable, ellipse_to_disk, risk_tables
+from ..risk.tables import RiskTable, ellipse_to_disk, risk_tables_batched
 from ..world.scenario import Scenario, WorldState
 from .problem import SearchResult
 from .registry import solve
@@ -88,20 +87,19 @@ def make_planning_tables(scenario: Scenario, horizon: int, clocks: int, batched:
     def rollouts(state: WorldState):
         return jax.vmap(lambda q: scenario.ego_rollout(state, q, clocks))(seqs)
 
-    def tables(state: WorldState, branches: Branches, draws, futures: FutureTables, paths, s):
-        pred = jax.vmap(lambda b: b.dense(futures))(branches)
-        paths, pred = ellipse_to_disk(paths, pred, along, across)   # the world's near-collision region
-        table = risk_tables(paths, pred, state.mask[1:], draws, across, num_maneuvers=num_maneuvers,
-                            decision_clocks=clocks, horizon=horizon, estimator=estimator)
-        return PlanningTables(risk=table, ego_s=s[:, clocks - 1::clocks], ego_s0=state.kin.s[0],
-                              valid_actions=scenario.ego_action_valid(state))
-
-    def build(state, branches, draws, futures):
-        return tables(state, branches, draws, futures, *rollouts(state))
-
     def build_batch(states, branches, draws, futures):
         paths, s = jax.vmap(rollouts)(states)
-        return jax.lax.map(lambda x: tables(x[0], x[1], draws, futures, x[2], x[3]), (states, branches, paths, s))
+        pred = jax.vmap(jax.vmap(lambda b: b.dense(futures)))(branches)
+        paths, pred = ellipse_to_disk(paths, pred, along, across)   # the world's near-collision region
+        table = risk_tables_batched(paths, pred, states.mask[:, 1:], draws, across, num_maneuvers=num_maneuvers,
+                                    decision_clocks=clocks, horizon=horizon, estimator=estimator)
+        return PlanningTables(risk=table, ego_s=s[:, :, clocks - 1::clocks], ego_s0=states.kin.s[:, 0],
+                              valid_actions=jax.vmap(scenario.ego_action_valid)(states))
+
+    def build(state, branches, draws, futures):
+        one = lambda x: x[None]
+        return jax.tree.map(lambda x: x[0], build_batch(jax.tree.map(one, state), jax.tree.map(one, branches),
+                                                        draws, futures))
 
     return jax.jit(build_batch if batched else build)
 

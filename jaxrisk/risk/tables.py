@@ -188,31 +188,46 @@ def blocks_far(ego_paths, mean, chol, valid, safety_sq, z_max):
 # Both estimators loop over blocks of branches with lax.map (a loop, not a vmap): the loop boundary
 # materialises each depth's hits, which otherwise XLA fuses into every consumer and recomputes
 # once per deeper depth; and a cond inside it really skips the work on a block (or group of ego
-# prefixes) that cannot come near (padding and pruned branches included). The skip tests are one
-# vectorised pass before the loop: inside it, each block's small test cost a quarter of a table.
+# prefixes) that cannot come near (padding and pruned branches included). Everything outside the
+# loops (the skip tests, the tables from the loops' counts) is vectorised over a piece's trials:
+# written per trial, its few dozen small operations cost about half of a lane-change table.
 
 
-def _sampled_hits(ego_paths, mb, lb, zb, okb, zmb, safety_sq, num_actions, horizon, decision_clocks):
-    """Monte Carlo hits of every block of branches against every distinct ego prefix.
+def _prefix_groups(ego_paths, num_actions, horizon, decision_clocks):
+    """The ego prefixes that share one skip test: [(depth d, rows (size, c, 2))], the paths of the
+    prefixes of length d + 1 over decision step d, first the depth-0 group of all A prefixes, then
+    per depth d >= 1 the A groups of the prefixes that share a first action (at H = 2 the
+    continuations of one prefix of depth 0). Grouping by the first action rather than by the parent
+    keeps 1 + (H - 1) A conds per block (13 at H = 4 rather than 85), which XLA compiles in seconds."""
+    a, c = num_actions, decision_clocks
+    groups = []
+    for d in range(horizon):
+        count = a ** min(d, 1)
+        size = a ** (d + 1) // count
+        rows = ego_paths[:: a ** (horizon - 1 - d), d * c:(d + 1) * c]
+        groups += [(d, rows[g * size:(g + 1) * size]) for g in range(count)]
+    return groups
 
-    ego_paths (P, H*c, 2); per block (NB, block, ...): means mb, Cholesky factors lb, draws zb,
-    valid okb, largest draw zmb. Returns per depth d (NB, block, A^(d+1), K) bool: draw k of a
-    branch nears ego prefix q at some control period of decision step d (its paths taken from the
-    first sequence of each prefix group). The prefixes of depth d >= 1 come in A groups, those that
-    share a first action (at H = 2 the continuations of one prefix of depth 0); a group whose step
-    no draw of the block can reach (``far_from_every_path`` on that window) is exact zeros, and a
-    block whose every group is far is not entered at all. Grouping by the first action rather than
-    by the parent keeps 1 + (H - 1) A conds per block (13 at H = 4 rather than 85), which XLA
-    compiles in seconds.
+
+def _groups_far(ego_paths, mb, lb, okb, zmb, safety_sq, num_actions, horizon, decision_clocks):
+    """(NB, groups) bool: per block of branches (NB, block, ...) and prefix group
+    (``_prefix_groups``), whether no draw of the block can reach the group in its step."""
+    c = decision_clocks
+    return jnp.stack([blocks_far(rows, mb[:, :, d * c:(d + 1) * c], lb[:, :, d * c:(d + 1) * c], okb, safety_sq, zmb)
+                      for d, rows in _prefix_groups(ego_paths, num_actions, horizon, decision_clocks)], axis=1)
+
+
+def _sampled_first_hits(ego_paths, mb, lb, zb, far, safety_sq, num_actions, horizon, decision_clocks):
+    """Monte Carlo first hits of every block of branches against every distinct ego prefix.
+
+    ego_paths (P, H*c, 2); per block (NB, block, ...): means mb, Cholesky factors lb, draws zb;
+    far (NB, groups) from ``_groups_far``. Returns per depth d (NB, block, A^(d+1)) float32: the
+    number of draws of a branch whose first near collision with ego prefix q is in decision step d
+    (its paths taken from the first sequence of each prefix group; ``_first_hit_counts``). A group
+    that is far is exact zeros, and a block whose every group is far is not entered at all.
     """
     a, c = num_actions, decision_clocks
-    steps = [slice(d * c, (d + 1) * c) for d in range(horizon)]
-    count = [a ** min(d, 1) for d in range(horizon)]  # groups at depth d
-    size = [a ** (d + 1) // count[d] for d in range(horizon)]  # prefixes per group
-    groups = [(d, ego_paths[:: a ** (horizon - 1 - d)][g * size[d]:(g + 1) * size[d], steps[d]])
-              for d in range(horizon) for g in range(count[d])]  # (depth, ego rows (size, c, 2))
-    far = jnp.stack([blocks_far(rows, mb[:, :, steps[d]], lb[:, :, steps[d]], okb, safety_sq, zmb)
-                     for d, rows in groups], axis=1)  # (NB, groups)
+    groups = _prefix_groups(ego_paths, num_actions, horizon, decision_clocks)
     hits = jax.vmap(jax.vmap(window_hits, in_axes=(0, None, None, None, None)), in_axes=(None, 0, 0, 0, None))
     block, num_samples = mb.shape[1], zb.shape[2]
 
@@ -221,39 +236,51 @@ def _sampled_hits(ego_paths, mb, lb, zb, okb, zmb, safety_sq, num_actions, horiz
 
         def group(k):
             d, rows = groups[k]
-            compute = lambda: hits(rows, m[:, steps[d]], l[:, steps[d]], z, safety_sq)  # (block, size, K)
-            return jax.lax.cond(far_groups[k], lambda: jnp.zeros((block, size[d], num_samples), bool), compute)
+            compute = lambda: hits(rows, m[:, d * c:(d + 1) * c], l[:, d * c:(d + 1) * c], z, safety_sq)
+            return jax.lax.cond(far_groups[k], lambda: jnp.zeros((block, len(rows), num_samples), bool), compute)
 
         def compute():
-            first = [sum(count[:d]) for d in range(horizon)]  # index of depth d's first group
-            return tuple(jnp.concatenate([group(k) for k in range(first[d], first[d] + count[d])], axis=1)
-                         for d in range(horizon))
+            per_depth = [[k for k, (d, _) in enumerate(groups) if d == depth] for depth in range(horizon)]
+            return _first_hit_counts(tuple(jnp.concatenate([group(k) for k in ks], axis=1) for ks in per_depth), a)
 
-        none = lambda: tuple(jnp.zeros((block, a ** (d + 1), num_samples), bool) for d in range(horizon))
+        none = lambda: tuple(jnp.zeros((block, a ** (d + 1)), jnp.float32) for d in range(horizon))
         return jax.lax.cond(jnp.all(far_groups), none, compute)
 
     return jax.lax.map(one_block, (mb, lb, zb, far))
 
 
-def _first_hit_stats(hits, num_actions):
-    """alpha, beta (..., P, H) float32 from per-depth hits (..., A^(d+1), K); see module docstring."""
-    horizon = len(hits)
-    num_samples = hits[0].shape[-1]
-    alive = jnp.ones(hits[0].shape[:-2] + (1, num_samples), dtype=bool)
-    # Counts of draws, exact integers in float32: the draws alive at depth d + 1 are those alive at
-    # d less those that hit at d, so only the hits are counted (the survivors were a second pass
-    # over the sample axis); dividing by K then gives the same numbers as the means.
-    alive_count = jnp.full(alive.shape[:-1], float(num_samples), jnp.float32)
-    alphas, betas = [], []
-    for d, hit in enumerate(hits):
-        stride = num_actions ** (horizon - 1 - d)
+def _first_hit_counts(hits, num_actions):
+    """Per depth d, (..., A^(d+1)) float32: the draws whose first hit along prefix q is at depth d,
+    from per-depth hits (..., A^(d+1), K) bool (counts, exact integers in float32)."""
+    alive = jnp.ones(hits[0].shape[:-2] + (1, hits[0].shape[-1]), dtype=bool)
+    counts = []
+    for hit in hits:
         alive = jnp.repeat(alive, num_actions, axis=-2)  # row q inherits its parent prefix q // A
+        counts.append(jnp.sum(hit & alive, axis=-1, dtype=jnp.float32))
+        alive = alive & ~hit
+    return tuple(counts)
+
+
+def _hit_stats(first_hits, num_samples, num_actions):
+    """alpha, beta (..., P, H) float32 from per-depth first-hit counts (..., A^(d+1)) of K draws;
+    see module docstring."""
+    horizon = len(first_hits)
+    # The draws alive at depth d + 1 are those alive at d less those first hit at d; dividing the
+    # counts by K gives the same numbers as means over the draws.
+    alive_count = jnp.full(first_hits[0].shape[:-1] + (1,), float(num_samples), jnp.float32)
+    alphas, betas = [], []
+    for d, hit_count in enumerate(first_hits):
+        stride = num_actions ** (horizon - 1 - d)
         alive_count = jnp.repeat(alive_count, num_actions, axis=-1)
-        hit_count = jnp.sum(hit & alive, axis=-1, dtype=jnp.float32)
         alphas.append(jnp.repeat(hit_count / num_samples, stride, axis=-1))
         betas.append(jnp.repeat(alive_count / num_samples, stride, axis=-1))
-        alive, alive_count = alive & ~hit, alive_count - hit_count
+        alive_count = alive_count - hit_count
     return jnp.stack(alphas, axis=-1), jnp.stack(betas, axis=-1)
+
+
+def _first_hit_stats(hits, num_actions):
+    """alpha, beta (..., P, H) float32 from per-depth hits (..., A^(d+1), K); see module docstring."""
+    return _hit_stats(_first_hit_counts(hits, num_actions), hits[0].shape[-1], num_actions)
 
 
 def _branch_window_measures(ego_paths, mean, chol, directions, safety_sq, num_actions, horizon, decision_clocks):
@@ -279,13 +306,13 @@ def _branch_window_measures(ego_paths, mean, chol, directions, safety_sq, num_ac
     return tuple(out)
 
 
-def _polar_measures(ego_paths, mb, lb, directions, okb, zmb, safety_sq, num_actions, horizon, decision_clocks):
+def _polar_measures(ego_paths, mb, lb, directions, far, safety_sq, num_actions, horizon, decision_clocks):
     """``_branch_window_measures`` of every block of branches (NB, block, ...), a block that no
-    point of the quadrature's disk brings near any ego path being exact zeros."""
+    point of the quadrature's disk brings near any ego path (far (NB,), ``blocks_far``) being
+    exact zeros."""
     window = functools.partial(_branch_window_measures, num_actions=num_actions, horizon=horizon,
                                decision_clocks=decision_clocks)
     per_block = jax.vmap(window, in_axes=(None, 0, 0, 0, None))
-    far = blocks_far(ego_paths, mb, lb, okb, safety_sq, zmb)
 
     def block(args):
         m, l, u, skip = args
@@ -343,6 +370,93 @@ def _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, decision_clocks
     return num_actions
 
 
+def _tables(ego_paths, pred: Prediction, agent_mask, draws, safety_distance, *, num_maneuvers: int,
+            decision_clocks: int, horizon: int, estimator: str, batch_size: int | None) -> RiskTable:
+    """``risk_tables`` of B trials (every input but ``draws`` with a leading B axis): the skip tests
+    and the tables vectorised over the trials, the estimator's block loop run trial by trial
+    (``lax.map``, ``batch_size`` trials vectorised at a time)."""
+    num_actions = _validate(ego_paths[0], jax.tree.map(lambda x: x[0], pred), agent_mask[0], draws, num_maneuvers,
+                            decision_clocks, horizon, estimator)
+    trials, n, s = pred.prob.shape
+    periods = horizon * decision_clocks
+    num_samples = draws.shape[2]
+    mean = pred.mean[:, :, :, :periods]
+    chol = pred.chol[:, :, :, :periods]
+    labels = pred.maneuver[:, :, :, : periods : decision_clocks]  # (B, n, S, H): maneuver at d*c
+    safety_sq = jnp.asarray(safety_distance, jnp.float32) ** 2
+
+    valid = pred.valid & agent_mask[:, :, None]
+    block = math.gcd(s, SKIP_BLOCK)
+    blocks = lambda x: x.reshape((n * s // block, block) + x.shape[2:])  # one trial's (n, S, ...)
+    per_branch = lambda x: x.reshape((trials, n, s) + x.shape[3:])  # (B, NB, block, ...) -> (B, n, S, ...)
+    mb, lb, okb = (jax.vmap(blocks)(x) for x in (mean, chol, valid))
+    loop = lambda body, *xs: jax.lax.map(lambda x: body(*x), xs, batch_size=batch_size)
+    static = dict(num_actions=num_actions, horizon=horizon, decision_clocks=decision_clocks)
+    if estimator == "polar":
+        zmb = jnp.full(okb.shape[1:], polar.R_MAX, jnp.float32)  # the disk the quadrature integrates over
+        far = jax.vmap(blocks_far, in_axes=(0, 0, 0, 0, None, None))(ego_paths, mb, lb, okb, safety_sq, zmb)
+        measures = loop(lambda e, m, l, f: _polar_measures(e, m, l, blocks(draws), f, safety_sq, **static),
+                        ego_paths, mb, lb, far)
+        alpha, beta = _first_hit_measures(tuple(per_branch(m[0]) for m in measures), num_actions)  # (B, n, S, P, H)
+        alpha_half, beta_half = _first_hit_measures(tuple(per_branch(m[1]) for m in measures), num_actions)
+    else:
+        zmb = blocks(jnp.max(jnp.linalg.norm(draws, axis=-1), axis=-1))  # (NB, block)
+        groups_far = functools.partial(_groups_far, zmb=zmb, safety_sq=safety_sq, **static)
+        far = jax.vmap(groups_far)(ego_paths, mb, lb, okb)
+        first_hits = loop(lambda e, m, l, f: _sampled_first_hits(e, m, l, blocks(draws), f, safety_sq, **static),
+                          ego_paths, mb, lb, far)
+        alpha, beta = _hit_stats(tuple(per_branch(h) for h in first_hits), num_samples, num_actions)  # (B, n, S, P, H)
+
+    codes_total = num_maneuvers**horizon
+    labels_ok = jnp.all((labels >= 0) & (labels < num_maneuvers), axis=-1)
+    prob_ok = jnp.isfinite(pred.prob)
+    weights = jnp.where(valid & labels_ok & prob_ok, pred.prob, 0.0).astype(jnp.float32)  # (B, n, S)
+    onehot = jax.nn.one_hot(_prefix_codes(labels, num_maneuvers), codes_total, dtype=jnp.float32)  # (B,n,S,H,C)
+    group_w = weights[..., None, None] * onehot
+    group_w2 = weights[..., None, None] ** 2 * onehot
+
+    def group_sum(per_branch_value, w):
+        return jnp.einsum("bjspd,bjsdc->bjpdc", per_branch_value, w)
+
+    num = group_sum(alpha, group_w)
+    den = group_sum(beta, group_w)
+    has_den = den > 0
+    safe_den = jnp.where(has_den, den, 1.0)
+    ratio = jnp.where(has_den, num / safe_den, 0.0)
+    if estimator == "polar":
+        half_den = group_sum(beta_half, group_w)
+        safe_half = jnp.where(half_den > 0, half_den, 1.0)
+        ratio_half = jnp.where(half_den > 0, group_sum(alpha_half, group_w) / safe_half, 0.0)
+        truncation = (1.0 + ratio) * polar.TRUNCATION_MASS * jnp.sum(group_w, axis=2)[:, :, None]
+        err = jnp.abs(ratio - ratio_half) + truncation / safe_den
+        se = jnp.where(has_den, err, 0.0)
+    else:
+        var_terms = (
+            group_sum(alpha * (1.0 - alpha), group_w2)
+            - 2.0 * ratio * group_sum(alpha * (1.0 - beta), group_w2)
+            + ratio**2 * group_sum(beta * (1.0 - beta), group_w2)
+        )
+        se = jnp.where(has_den, jnp.sqrt(jnp.clip(var_terms, 0.0, None) / num_samples) / safe_den, 0.0)
+
+    masked = ~agent_mask
+    code_zero = jnp.zeros((codes_total,), jnp.float32).at[0].set(1.0)
+    prefix_prob = jnp.where(masked[..., None, None], code_zero, jnp.sum(group_w, axis=2))
+    surv = jnp.where(masked[..., None, None, None], code_zero, den)
+
+    positions_finite = jnp.all(jnp.isfinite(mean), axis=(-2, -1)) & jnp.all(jnp.isfinite(chol), axis=(-3, -2, -1))
+    branch_bad = valid & ~(positions_finite & labels_ok & prob_ok)
+    ego_bad = ~jnp.all(jnp.isfinite(ego_paths), axis=(1, 2, 3))
+    bad_input = agent_mask & (jnp.any(branch_bad, axis=-1) | ego_bad[:, None])
+    return RiskTable(
+        prefix_prob=prefix_prob,
+        pruned_mass=jnp.where(agent_mask, pred.pruned_mass, 0.0).astype(jnp.float32),
+        step_risk=ratio,
+        step_risk_se=se,
+        prefix_surv_prob=surv,
+        bad_input=bad_input,
+    )
+
+
 @functools.partial(jax.jit, static_argnames=("num_maneuvers", "decision_clocks", "horizon", "estimator"))
 def risk_tables(
     ego_paths: jax.Array,
@@ -356,7 +470,7 @@ def risk_tables(
     horizon: int,
     estimator: str = "montecarlo",
 ) -> RiskTable:
-    """Build the ``RiskTable`` for one planning problem (vmap over a leading trial axis for B).
+    """Build the ``RiskTable`` for one planning problem (``risk_tables_batched`` for B).
 
     Args:
       ego_paths: (P, H*c, 2) float32 ego positions per control period for the P = A^H sequences.
@@ -371,79 +485,11 @@ def risk_tables(
       num_maneuvers: M (static); decision_clocks: c (static); horizon: H (static);
       estimator: "montecarlo" or "polar" (static; module docstring).
     """
-    num_actions = _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, decision_clocks, horizon, estimator)
-    n, s = pred.prob.shape
-    periods = horizon * decision_clocks
-    num_samples = draws.shape[2]
-    codes_total = num_maneuvers**horizon
-    mean = pred.mean[:, :, :periods]
-    chol = pred.chol[:, :, :periods]
-    labels = pred.maneuver[:, :, : periods : decision_clocks]  # (n, S, H): maneuver at d*c
-    safety_sq = jnp.asarray(safety_distance, jnp.float32) ** 2
-
-    valid = pred.valid & agent_mask[:, None]
-    block = math.gcd(s, SKIP_BLOCK)
-    blocks = lambda x: x.reshape((n * s // block, block) + x.shape[2:])
-    per_branch = lambda x: x.reshape((n, s) + x.shape[2:])
-    if estimator == "polar":
-        z_max = jnp.full((n, s), polar.R_MAX, jnp.float32)  # the disk the quadrature integrates over
-        measures = _polar_measures(ego_paths, *map(blocks, (mean, chol, draws, valid, z_max)), safety_sq,
-                                   num_actions, horizon, decision_clocks)
-        alpha, beta = _first_hit_measures(tuple(per_branch(m[0]) for m in measures), num_actions)  # (n, S, P, H)
-        alpha_half, beta_half = _first_hit_measures(tuple(per_branch(m[1]) for m in measures), num_actions)
-    else:
-        z_max = jnp.max(jnp.linalg.norm(draws, axis=-1), axis=-1)  # (n, S)
-        hits = _sampled_hits(ego_paths, *map(blocks, (mean, chol, draws, valid, z_max)), safety_sq,
-                             num_actions, horizon, decision_clocks)
-        alpha, beta = _first_hit_stats(tuple(per_branch(h) for h in hits), num_actions)  # (n, S, P, H)
-
-    labels_ok = jnp.all((labels >= 0) & (labels < num_maneuvers), axis=-1)
-    prob_ok = jnp.isfinite(pred.prob)
-    weights = jnp.where(valid & labels_ok & prob_ok, pred.prob, 0.0).astype(jnp.float32)  # (n, S)
-    onehot = jax.nn.one_hot(_prefix_codes(labels, num_maneuvers), codes_total, dtype=jnp.float32)  # (n,S,H,C)
-    group_w = weights[:, :, None, None] * onehot
-    group_w2 = weights[:, :, None, None] ** 2 * onehot
-
-    def group_sum(per_branch_value, w):
-        return jnp.einsum("jspd,jsdc->jpdc", per_branch_value, w)
-
-    num = group_sum(alpha, group_w)
-    den = group_sum(beta, group_w)
-    has_den = den > 0
-    safe_den = jnp.where(has_den, den, 1.0)
-    ratio = jnp.where(has_den, num / safe_den, 0.0)
-    if estimator == "polar":
-        half_den = group_sum(beta_half, group_w)
-        safe_half = jnp.where(half_den > 0, half_den, 1.0)
-        ratio_half = jnp.where(half_den > 0, group_sum(alpha_half, group_w) / safe_half, 0.0)
-        truncation = (1.0 + ratio) * polar.TRUNCATION_MASS * jnp.sum(group_w, axis=1)[:, None]
-        err = jnp.abs(ratio - ratio_half) + truncation / safe_den
-        se = jnp.where(has_den, err, 0.0)
-    else:
-        var_terms = (
-            group_sum(alpha * (1.0 - alpha), group_w2)
-            - 2.0 * ratio * group_sum(alpha * (1.0 - beta), group_w2)
-            + ratio**2 * group_sum(beta * (1.0 - beta), group_w2)
-        )
-        se = jnp.where(has_den, jnp.sqrt(jnp.clip(var_terms, 0.0, None) / num_samples) / safe_den, 0.0)
-
-    masked = ~agent_mask
-    code_zero = jnp.zeros((codes_total,), jnp.float32).at[0].set(1.0)
-    prefix_prob = jnp.where(masked[:, None, None], code_zero, jnp.sum(group_w, axis=1))
-    surv = jnp.where(masked[:, None, None, None], code_zero, den)
-
-    positions_finite = jnp.all(jnp.isfinite(mean), axis=(-2, -1)) & jnp.all(jnp.isfinite(chol), axis=(-3, -2, -1))
-    branch_bad = valid & ~(positions_finite & labels_ok & prob_ok)
-    ego_bad = ~jnp.all(jnp.isfinite(ego_paths))
-    bad_input = agent_mask & (jnp.any(branch_bad, axis=-1) | ego_bad)
-    return RiskTable(
-        prefix_prob=prefix_prob,
-        pruned_mass=jnp.where(agent_mask, pred.pruned_mass, 0.0).astype(jnp.float32),
-        step_risk=ratio,
-        step_risk_se=se,
-        prefix_surv_prob=surv,
-        bad_input=bad_input,
-    )
+    one = lambda x: x[None]
+    table = _tables(one(ego_paths), jax.tree.map(one, pred), one(agent_mask), draws, safety_distance,
+                    num_maneuvers=num_maneuvers, decision_clocks=decision_clocks, horizon=horizon,
+                    estimator=estimator, batch_size=None)
+    return jax.tree.map(lambda x: x[0], table)
 
 
 @functools.partial(jax.jit, static_argnames=("num_maneuvers", "decision_clocks", "horizon", "batch_size", "estimator"))
@@ -465,17 +511,11 @@ def risk_tables_batched(
     ego_paths (B, P, H*c, 2), pred fields (B, n, ...), agent_mask (B, n); ``draws`` (n, S, K, 2) is
     shared by all trials (each trial's estimates stay unbiased; their MC errors are correlated, so
     vmap ``risk_tables`` with per-trial draws where independent errors matter).
-    Trials go through ``lax.map`` with ``batch_size`` trials vectorised at a time (None: one at a
-    time). On CPU one trial's working set fits in cache and a vmapped batch of 100 does not:
-    ``jax.vmap(risk_tables)`` gives identical numbers more slowly (README, *Benchmarks*).
+    The skip tests and the tables from the estimator's counts are vectorised over the trials; the
+    estimator's loop over blocks of branches runs trial by trial (``lax.map``, ``batch_size``
+    trials vectorised at a time; None: one at a time). On CPU one trial's working set fits in
+    cache and a vmapped batch of 100 does not: ``jax.vmap(risk_tables)`` gives identical numbers
+    more slowly (README, *Benchmarks*).
     """
-    one = functools.partial(
-        risk_tables,
-        draws=draws,
-        safety_distance=safety_distance,
-        num_maneuvers=num_maneuvers,
-        decision_clocks=decision_clocks,
-        horizon=horizon,
-        estimator=estimator,
-    )
-    return jax.lax.map(lambda trial: one(*trial), (ego_paths, pred, agent_mask), batch_size=batch_size)
+    return _tables(ego_paths, pred, agent_mask, draws, safety_distance, num_maneuvers=num_maneuvers,
+                   decision_clocks=decision_clocks, horizon=horizon, estimator=estimator, batch_size=batch_size)
