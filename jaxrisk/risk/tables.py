@@ -193,6 +193,13 @@ def blocks_far(ego_paths, mean, chol, valid, safety_sq, z_max):
 # written per trial, its few dozen small operations cost about half of a lane-change table.
 
 
+def _unless(far, compute):
+    """``compute()``, or zeros of its shapes where every entry of ``far`` is True (a cond: the
+    work is really skipped)."""
+    none = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(compute))
+    return jax.lax.cond(jnp.all(far), none, compute)
+
+
 def _prefix_groups(ego_paths, num_actions, horizon, decision_clocks):
     """The ego prefixes that share one skip test: [(depth d, rows (size, c, 2))], the paths of the
     prefixes of length d + 1 over decision step d, first the depth-0 group of all A prefixes, then
@@ -229,22 +236,20 @@ def _sampled_first_hits(ego_paths, mb, lb, zb, far, safety_sq, num_actions, hori
     a, c = num_actions, decision_clocks
     groups = _prefix_groups(ego_paths, num_actions, horizon, decision_clocks)
     hits = jax.vmap(jax.vmap(window_hits, in_axes=(0, None, None, None, None)), in_axes=(None, 0, 0, 0, None))
-    block, num_samples = mb.shape[1], zb.shape[2]
 
     def one_block(args):
         m, l, z, far_groups = args
 
         def group(k):
             d, rows = groups[k]
-            compute = lambda: hits(rows, m[:, d * c:(d + 1) * c], l[:, d * c:(d + 1) * c], z, safety_sq)
-            return jax.lax.cond(far_groups[k], lambda: jnp.zeros((block, len(rows), num_samples), bool), compute)
+            return _unless(far_groups[k], lambda: hits(rows, m[:, d * c:(d + 1) * c], l[:, d * c:(d + 1) * c], z,
+                                                       safety_sq))
 
         def compute():
             per_depth = [[k for k, (d, _) in enumerate(groups) if d == depth] for depth in range(horizon)]
             return _first_hit_counts(tuple(jnp.concatenate([group(k) for k in ks], axis=1) for ks in per_depth), a)
 
-        none = lambda: tuple(jnp.zeros((block, a ** (d + 1)), jnp.float32) for d in range(horizon))
-        return jax.lax.cond(jnp.all(far_groups), none, compute)
+        return _unless(far_groups, compute)
 
     return jax.lax.map(one_block, (mb, lb, zb, far))
 
@@ -316,9 +321,7 @@ def _polar_measures(ego_paths, mb, lb, directions, far, safety_sq, num_actions, 
 
     def block(args):
         m, l, u, skip = args
-        compute = lambda: per_block(ego_paths, m, l, u, safety_sq)
-        none = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(compute))
-        return jax.lax.cond(skip, none, compute)
+        return _unless(skip, lambda: per_block(ego_paths, m, l, u, safety_sq))
 
     return jax.lax.map(block, (mb, lb, directions, far))
 
@@ -395,15 +398,16 @@ def _tables(ego_paths, pred: Prediction, agent_mask, draws, safety_distance, *, 
     if estimator == "polar":
         zmb = jnp.full(okb.shape[1:], polar.R_MAX, jnp.float32)  # the disk the quadrature integrates over
         far = jax.vmap(blocks_far, in_axes=(0, 0, 0, 0, None, None))(ego_paths, mb, lb, okb, safety_sq, zmb)
-        measures = loop(lambda e, m, l, f: _polar_measures(e, m, l, blocks(draws), f, safety_sq, **static),
-                        ego_paths, mb, lb, far)
+        measures = loop(lambda e, m, l, f: _unless(f, lambda: _polar_measures(e, m, l, blocks(draws), f, safety_sq,
+                                                                              **static)), ego_paths, mb, lb, far)
         alpha, beta = _first_hit_measures(tuple(per_branch(m[0]) for m in measures), num_actions)  # (B, n, S, P, H)
         alpha_half, beta_half = _first_hit_measures(tuple(per_branch(m[1]) for m in measures), num_actions)
     else:
         zmb = blocks(jnp.max(jnp.linalg.norm(draws, axis=-1), axis=-1))  # (NB, block)
         groups_far = functools.partial(_groups_far, zmb=zmb, safety_sq=safety_sq, **static)
         far = jax.vmap(groups_far)(ego_paths, mb, lb, okb)
-        first_hits = loop(lambda e, m, l, f: _sampled_first_hits(e, m, l, blocks(draws), f, safety_sq, **static),
+        first_hits = loop(lambda e, m, l, f: _unless(f, lambda: _sampled_first_hits(e, m, l, blocks(draws), f,
+                                                                                    safety_sq, **static)),
                           ego_paths, mb, lb, far)
         alpha, beta = _hit_stats(tuple(per_branch(h) for h in first_hits), num_samples, num_actions)  # (B, n, S, P, H)
 
