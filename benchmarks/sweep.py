@@ -1,6 +1,6 @@
 """Closed-loop throughput: N trials of one planner (default 'ours' at Delta = 0.001), in chunks.
 
-Compilation is excluded: one chunk of the same size runs first as a warm-up. Reports wall
+Compilation is excluded: one chunk of each size the run uses runs first as a warm-up. Reports wall
 time, live trial-steps simulated per second of wall time (``trial_steps_per_s``: every control
 period of every trial still running), the host-side search time summed over the search worker
 processes, and the time the host waited for the batched JAX calls (search and risk tables
@@ -38,7 +38,10 @@ def main():
     cfg = load_config(args.config)
     loop = ClosedLoop(cfg, intent_model(cfg, library_for(cfg)), PlannerSpec(args.planner, args.risk_bound))
     t0 = time.perf_counter()
-    loop.run(trial_keys(10**6, 0, args.chunk))  # warm-up: compiles for this chunk size
+    # Warm-up: compiles for every chunk size the timed run uses (a last, partial chunk has its own
+    # shapes: without it, --trials 400 timed the compilation of the 150-trial chunk's programs).
+    for size in sorted({min(args.chunk, args.trials), args.trials % args.chunk} - {0}):
+        loop.run(trial_keys(10**6, 0, size))
     compile_s = time.perf_counter() - t0
     wall = planner = jax_s = 0.0
     outcomes, trial_steps = [], 0
