@@ -76,8 +76,10 @@ def make_planning_tables(scenario: Scenario, horizon: int, clocks: int, batched:
     draws: (n, S, K, 2) nodes of the configured estimator (``scenario.cfg.risk.estimator``;
     ``risk.tables.estimator_nodes``), shared by all calls (common random numbers).
     ``batched``: the builder takes B trials (states and branches with a leading B axis; the
-    tables gain one). The ego rollouts of all B trials are then one vectorised call, and the
-    tables are built one trial at a time (``lax.map``): one trial's working set fits in cache.
+    tables gain one). The ego rollouts, the prediction's gather and the tables are then vectorised
+    over the B trials (``risk_tables_batched``) but for the estimator's loop over blocks of
+    branches, which runs one trial at a time (``lax.map``): one trial's working set fits in cache.
+    Without ``batched`` it is the same computation for a batch of one.
     """
     seqs = jnp.asarray(action_sequences(len(scenario.actions), horizon))
     num_maneuvers = len(scenario.maneuvers)
