@@ -373,11 +373,66 @@ def _validate(ego_paths, pred, agent_mask, draws, num_maneuvers, decision_clocks
     return num_actions
 
 
-def _tables(ego_paths, pred: Prediction, agent_mask, draws, safety_distance, *, num_maneuvers: int,
-            decision_clocks: int, horizon: int, estimator: str, batch_size: int | None) -> RiskTable:
-    """``risk_tables`` of B trials (every input but ``draws`` with a leading B axis): the skip tests
-    and the tables vectorised over the trials, the estimator's block loop run trial by trial
-    (``lax.map``, ``batch_size`` trials vectorised at a time)."""
+@functools.partial(jax.jit, static_argnames=("num_maneuvers", "decision_clocks", "horizon", "estimator"))
+def risk_tables(
+    ego_paths: jax.Array,
+    pred: Prediction,
+    agent_mask: jax.Array,
+    draws: jax.Array,
+    safety_distance,
+    *,
+    num_maneuvers: int,
+    decision_clocks: int,
+    horizon: int,
+    estimator: str = "montecarlo",
+) -> RiskTable:
+    """Build the ``RiskTable`` for one planning problem (``risk_tables_batched`` for B).
+
+    Args:
+      ego_paths: (P, H*c, 2) float32 ego positions per control period for the P = A^H sequences.
+      pred: ``Prediction`` with a leading agent axis: prob (n,S), maneuver (n,S,h) int32,
+        mean (n,S,h,2), chol (n,S,h,2,2), valid (n,S) bool, pruned_mass (n,); h >= H*c.
+      agent_mask: (n,) bool, False for padded agents.
+      draws: (n, S, K, 2) float32 nodes of the estimator, ``estimator_nodes``: standard-normal
+        draws ``agent_branch_draws(key, n, S, K)`` for ``montecarlo``, unit directions
+        ``polar.agent_branch_directions(key, n, S, N)`` for ``polar`` (common random numbers:
+        reuse the same array across calls).
+      safety_distance: () float, d_s in metres (traced: sweeping it does not recompile).
+      num_maneuvers: M (static); decision_clocks: c (static); horizon: H (static);
+      estimator: "montecarlo" or "polar" (static; module docstring).
+    """
+    one = lambda x: x[None]
+    table = risk_tables_batched(one(ego_paths), jax.tree.map(one, pred), one(agent_mask), draws, safety_distance,
+                                num_maneuvers=num_maneuvers, decision_clocks=decision_clocks, horizon=horizon,
+                                estimator=estimator)
+    return jax.tree.map(lambda x: x[0], table)
+
+
+@functools.partial(jax.jit, static_argnames=("num_maneuvers", "decision_clocks", "horizon", "batch_size", "estimator"))
+def risk_tables_batched(
+    ego_paths: jax.Array,
+    pred: Prediction,
+    agent_mask: jax.Array,
+    draws: jax.Array,
+    safety_distance,
+    *,
+    num_maneuvers: int,
+    decision_clocks: int,
+    horizon: int,
+    batch_size: int | None = None,
+    estimator: str = "montecarlo",
+) -> RiskTable:
+    """``risk_tables`` for B trials in one call: every input and output gains a leading B axis.
+
+    ego_paths (B, P, H*c, 2), pred fields (B, n, ...), agent_mask (B, n); ``draws`` (n, S, K, 2) is
+    shared by all trials (each trial's estimates stay unbiased; their MC errors are correlated, so
+    vmap ``risk_tables`` with per-trial draws where independent errors matter).
+    The skip tests and the tables from the estimator's counts are vectorised over the trials; the
+    estimator's loop over blocks of branches runs trial by trial (``lax.map``, ``batch_size``
+    trials vectorised at a time; None: one at a time). On CPU one trial's working set fits in
+    cache and a vmapped batch of 100 does not: ``jax.vmap(risk_tables)`` gives identical numbers
+    more slowly (README, *Benchmarks*).
+    """
     num_actions = _validate(ego_paths[0], jax.tree.map(lambda x: x[0], pred), agent_mask[0], draws, num_maneuvers,
                             decision_clocks, horizon, estimator)
     trials, n, s = pred.prob.shape
@@ -459,67 +514,3 @@ def _tables(ego_paths, pred: Prediction, agent_mask, draws, safety_distance, *, 
         prefix_surv_prob=surv,
         bad_input=bad_input,
     )
-
-
-@functools.partial(jax.jit, static_argnames=("num_maneuvers", "decision_clocks", "horizon", "estimator"))
-def risk_tables(
-    ego_paths: jax.Array,
-    pred: Prediction,
-    agent_mask: jax.Array,
-    draws: jax.Array,
-    safety_distance,
-    *,
-    num_maneuvers: int,
-    decision_clocks: int,
-    horizon: int,
-    estimator: str = "montecarlo",
-) -> RiskTable:
-    """Build the ``RiskTable`` for one planning problem (``risk_tables_batched`` for B).
-
-    Args:
-      ego_paths: (P, H*c, 2) float32 ego positions per control period for the P = A^H sequences.
-      pred: ``Prediction`` with a leading agent axis: prob (n,S), maneuver (n,S,h) int32,
-        mean (n,S,h,2), chol (n,S,h,2,2), valid (n,S) bool, pruned_mass (n,); h >= H*c.
-      agent_mask: (n,) bool, False for padded agents.
-      draws: (n, S, K, 2) float32 nodes of the estimator, ``estimator_nodes``: standard-normal
-        draws ``agent_branch_draws(key, n, S, K)`` for ``montecarlo``, unit directions
-        ``polar.agent_branch_directions(key, n, S, N)`` for ``polar`` (common random numbers:
-        reuse the same array across calls).
-      safety_distance: () float, d_s in metres (traced: sweeping it does not recompile).
-      num_maneuvers: M (static); decision_clocks: c (static); horizon: H (static);
-      estimator: "montecarlo" or "polar" (static; module docstring).
-    """
-    one = lambda x: x[None]
-    table = _tables(one(ego_paths), jax.tree.map(one, pred), one(agent_mask), draws, safety_distance,
-                    num_maneuvers=num_maneuvers, decision_clocks=decision_clocks, horizon=horizon,
-                    estimator=estimator, batch_size=None)
-    return jax.tree.map(lambda x: x[0], table)
-
-
-@functools.partial(jax.jit, static_argnames=("num_maneuvers", "decision_clocks", "horizon", "batch_size", "estimator"))
-def risk_tables_batched(
-    ego_paths: jax.Array,
-    pred: Prediction,
-    agent_mask: jax.Array,
-    draws: jax.Array,
-    safety_distance,
-    *,
-    num_maneuvers: int,
-    decision_clocks: int,
-    horizon: int,
-    batch_size: int | None = None,
-    estimator: str = "montecarlo",
-) -> RiskTable:
-    """``risk_tables`` for B trials in one call: every input and output gains a leading B axis.
-
-    ego_paths (B, P, H*c, 2), pred fields (B, n, ...), agent_mask (B, n); ``draws`` (n, S, K, 2) is
-    shared by all trials (each trial's estimates stay unbiased; their MC errors are correlated, so
-    vmap ``risk_tables`` with per-trial draws where independent errors matter).
-    The skip tests and the tables from the estimator's counts are vectorised over the trials; the
-    estimator's loop over blocks of branches runs trial by trial (``lax.map``, ``batch_size``
-    trials vectorised at a time; None: one at a time). On CPU one trial's working set fits in
-    cache and a vmapped batch of 100 does not: ``jax.vmap(risk_tables)`` gives identical numbers
-    more slowly (README, *Benchmarks*).
-    """
-    return _tables(ego_paths, pred, agent_mask, draws, safety_distance, num_maneuvers=num_maneuvers,
-                   decision_clocks=decision_clocks, horizon=horizon, estimator=estimator, batch_size=batch_size)
