@@ -305,24 +305,44 @@ class WithoutLeafSums(VehicleProblem):
     """The same problem seen through the generic ``CCProblem`` methods only."""
 
     terminal_outcome_sums = None
+    compiled_rao_star = None
+    compiled_safest = None
 
 
-@settings(max_examples=25, deadline=None)
+def search_fields(result):
+    return (result.feasible, result.action, dict(result.policy), result.cost, result.exec_risk, result.status,
+            result.nodes_expanded, result.node_evaluations)
+
+
+@settings(max_examples=40, deadline=None)
 @given(st.integers(1, 3), st.integers(1, 3), st.integers(0, 2**31 - 1), st.sampled_from([0.0, 1e-3, 0.05]),
-       st.sampled_from([0.001, 0.05, 1.0]))
-def test_terminal_outcome_sums_change_no_search(n, H, seed, epsilon, delta):
-    """RAO* with VehicleProblem's fast path at depth H - 1 gives the generic search's result bit
-    for bit: policy, cost, execution risk, expansions, evaluations and the pruned mass."""
-    model = BranchModel(np.random.default_rng(seed), n, len(COSTS), 3, H)
+       st.sampled_from([0.0, 0.001, 0.05, 1.0]), st.sampled_from([100_000, 3, 0]), st.booleans())
+def test_fast_paths_change_no_search(n, H, seed, epsilon, delta, budget, mask_one):
+    """RAO* compiled (``compiled.rao_star``) and node by node with VehicleProblem's fast path at
+    depth H - 1 give the generic search's result bit for bit: status, policy, cost, execution risk,
+    expansions, evaluations and the pruned mass; so does the safest-policy walk (compiled and
+    generic) after it. Masked agents, certain hits, exact ties, an exhausted budget, a single valid
+    first action, and bounds of 0 and 1 included."""
+    rng = np.random.default_rng(seed)
+    model = BranchModel(rng, n, 3, 3, H, masked=(0,) if mask_one and n > 1 else (), certain_hits=bool(seed % 2))
+    if seed % 3 == 0:
+        model.valid = np.array([True, False, False])
+    if seed % 4 < 2:   # actions 0 and 1 cost and advance alike: exact ties (in risk too where it is 0)
+        model.ego_step = [np.repeat(step[::3], 3) for step in model.ego_step]
     tables = model.tables()
-    kwargs = dict(action_costs=COSTS, decision_s=DECISION_S, goal_s=model.ego_s0 + 0.75 * H * V_MAX * DECISION_S,
-                  max_speed=V_MAX, num_maneuvers=3, epsilon=epsilon)
-    fast, slow = VehicleProblem(tables, **kwargs), WithoutLeafSums(tables, **kwargs)
-    a, b = rao_star(fast, delta), rao_star(slow, delta)
-    assert (a.feasible, a.action, a.policy, a.cost, a.exec_risk, a.status) == \
-        (b.feasible, b.action, b.policy, b.cost, b.exec_risk, b.status)
-    assert (a.nodes_expanded, a.node_evaluations) == (b.nodes_expanded, b.node_evaluations)
-    assert fast.pruned_mass == slow.pruned_mass
+    kwargs = dict(action_costs=(1.0, 1.0, 1.2), decision_s=DECISION_S,
+                  goal_s=model.ego_s0 + 0.75 * H * V_MAX * DECISION_S, max_speed=V_MAX, num_maneuvers=3,
+                  epsilon=epsilon)
+    fast, summed = VehicleProblem(tables, **kwargs), VehicleProblem(tables, **kwargs)
+    slow = WithoutLeafSums(tables, **kwargs)
+    results = [rao_star(fast, delta, max_expansions=budget),
+               rao_star(summed, delta, max_expansions=budget, generic=True),
+               rao_star(slow, delta, max_expansions=budget)]
+    assert not (results[0].feasible and isinstance(results[0].policy, dict))   # the compiled search ran
+    assert search_fields(results[0]) == search_fields(results[1]) == search_fields(results[2])
+    assert fast.pruned_mass == summed.pruned_mass == slow.pruned_mass
+    assert safest_action(fast) == safest_action(summed, generic=True) == safest_action(slow)
+    assert fast.pruned_mass == summed.pruned_mass == slow.pruned_mass
 
 
 def summed_outcomes(problem, node, action):
@@ -338,7 +358,7 @@ def summed_outcomes(problem, node, action):
 @given(st.integers(1, 3), st.integers(1, 3), st.integers(0, 2**31 - 1), st.sampled_from([0.0, 1e-3, 0.05]),
        st.booleans())
 def test_compiled_terminal_sums_equal_the_enumeration_everywhere(n, H, seed, epsilon, mask_one):
-    """Every node at depth H - 1 and every action: the compiled sums (``vehicle._leaf_sums``) are
+    """Every node at depth H - 1 and every action: the compiled sums (``compiled.leaf_sums``) are
     the generic enumeration's bit for bit, and so is the pruned mass after each call (a search
     reads only some of these nodes; here all of them, masked agents and certain hits included)."""
     rng = np.random.default_rng(seed)

@@ -59,7 +59,7 @@ from ..world.scenario import Scenario
 from .figures import plot_profile
 from .results import ProfileRecord
 from ..planner.registry import SOLVERS
-from ..planner.vehicle import VehicleProblem, make_planning_tables, solve_gc_paused, vehicle_problem, warm_leaf_sums
+from ..planner.vehicle import VehicleProblem, make_planning_tables, solve_gc_paused, vehicle_problem, warm_compiled
 
 DEFAULT_CONFIG = "lane_change"
 """The shipped lane-change config (``jaxrisk.config.load_config`` takes names)."""
@@ -251,7 +251,7 @@ def profile_cell(case: PlanningCase, states, budget_s: float, *, solver: str = "
     compile_s = time.perf_counter() - t0
     # The search's compiled sums load (or compile) on their first call for each agent count: a
     # tiny problem of this cell's size, so that no timed plan pays it.
-    warm_leaf_sums(cfg.agents.count, len(cfg.agents.maneuvers))
+    warm_compiled(cfg.agents.count, len(cfg.agents.maneuvers))
     runs, recognize_ms = [], []
     for i, state in enumerate(states):
         t1 = time.perf_counter()

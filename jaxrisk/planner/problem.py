@@ -76,6 +76,9 @@ class CCProblem(Protocol):
     # number of outcomes with p > 0, the missing mass and the two sums exactly as
     # ``checked_outcomes``, ``risk`` and ``heuristic`` would give them, summed left to right in
     # ``outcomes``' order (so a search finds the same policy, bit for bit, with or without it).
+    #   compiled_rao_star(risk_bound, max_expansions) -> SearchResult or None, and
+    #   compiled_safest() -> (action, execution risk, cost): the problem's own compiled ``rao_star``
+    # and ``safest_action``, bit for bit theirs (side effects included); None: use the generic one.
 
 
 class SearchResult(NamedTuple):
@@ -85,8 +88,9 @@ class SearchResult(NamedTuple):
       feasible:         bool, a policy with er(root) <= risk_bound was found.
       action:           the policy's action at the root, or None (infeasible, budget exhausted,
                         or terminal root).
-      policy:           dict node -> action over the non-terminal nodes the policy reaches with
-                        positive probability (depth-first order); {} when not feasible.
+      policy:           mapping node -> action over the non-terminal nodes the policy reaches with
+                        positive probability (depth-first order; a dict, or a problem's own mapping
+                        from its compiled search); {} when not feasible.
       cost:             float, expected cost V(root) of ``policy``; math.inf when not feasible.
       exec_risk:        float, er(root) of ``policy``; math.inf when not feasible.
       nodes_expanded:   int, nodes whose actions and outcomes were generated.
@@ -98,7 +102,7 @@ class SearchResult(NamedTuple):
 
     feasible: bool
     action: Hashable | None
-    policy: dict
+    policy: Mapping
     cost: float
     exec_risk: float
     nodes_expanded: int
@@ -241,7 +245,7 @@ def evaluate_policy(problem: CCProblem, policy: Mapping[Hashable, Hashable]) -> 
     return walk(problem.root)
 
 
-def safest_action(problem: CCProblem) -> tuple[Hashable | None, float, float]:
+def safest_action(problem: CCProblem, generic: bool = False) -> tuple[Hashable | None, float, float]:
     """(action, execution risk, expected cost) at the root of the policy with the least execution
     risk, ties to the lower expected cost, then to the earlier action; action None at a terminal
     root. The whole tree is walked (at depth H - 1 through ``terminal_outcome_sums`` where the
@@ -250,7 +254,11 @@ def safest_action(problem: CCProblem) -> tuple[Hashable | None, float, float]:
     Below a node with r(b) < 1, er(b, a) grows strictly with every child's er, so the safest
     policy is made of its children's safest policies and the (er, cost) minimum can be taken node
     by node. Where every policy of a subtree fails for certain (its least er is 1, e.g. r(b) = 1)
-    all of them tie and the cheapest is taken."""
+    all of them tie and the cheapest is taken. ``generic``: walk here even where the problem has
+    a compiled walk of its own (``compiled_safest``)."""
+    own = None if generic else getattr(problem, "compiled_safest", None)
+    if own is not None:
+        return own()
     terminal_sums = getattr(problem, "terminal_outcome_sums", None)
 
     def walk(node):

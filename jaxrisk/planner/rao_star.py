@@ -247,7 +247,8 @@ class _RaoStar:
         return policy
 
 
-def rao_star(problem: CCProblem, risk_bound: float, *, max_expansions: int = 100_000) -> SearchResult:
+def rao_star(problem: CCProblem, risk_bound: float, *, max_expansions: int = 100_000,
+             generic: bool = False) -> SearchResult:
     """RAO*: best-first AND-OR search for the cheapest policy with er(root) <= risk_bound.
 
     Faithful to Santana et al. (2016): the best partial policy's fringe is expanded (one node
@@ -270,10 +271,16 @@ def rao_star(problem: CCProblem, risk_bound: float, *, max_expansions: int = 100
       risk_bound: Delta >= 0.
       max_expansions: expansion budget; when hit, the result is ``status="budget_exhausted"``
         with ``feasible=False`` (a partial policy carries no risk guarantee).
+      generic: search node by node here even where the problem has a compiled search of its own
+        (``compiled_rao_star``, which must give this search's result bit for bit).
     """
     delta = check_risk_bound(risk_bound)
     if not isinstance(max_expansions, int) or max_expansions < 0:
         raise ValueError(f"max_expansions must be an int >= 0, got {max_expansions!r}")
+    own = None if generic else getattr(problem, "compiled_rao_star", None)
+    result = own(delta, max_expansions) if own is not None else None
+    if result is not None:
+        return result
     t0 = time.perf_counter()
     search = _RaoStar(problem, delta)
     status = search.run(max_expansions)

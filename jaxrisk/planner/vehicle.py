@@ -33,16 +33,18 @@ from __future__ import annotations
 import contextlib
 import gc
 import itertools
+import time
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
-import numba
 import numpy as np
 from flax import struct
 
 from ..risk.tables import RiskTable, ellipse_to_disk, risk_tables_batched
 from ..world.scenario import Scenario, WorldState
-from .problem import SearchResult
+from . import compiled
+from .problem import SearchResult, failed_result
 from .registry import solve
 
 
@@ -106,65 +108,17 @@ def make_planning_tables(scenario: Scenario, horizon: int, clocks: int, batched:
     return jax.jit(build_batch if batched else build)
 
 
-@numba.njit(cache=True)
-def _leaf_sums(cond, safe, q, g, eps, h):
-    """``VehicleProblem.terminal_outcome_sums`` of the node with label codes ``g`` (n ints) after ego
-    prefix ``q``: cond, safe (n, Q, G, M) float64 (the step's ``_cond`` and ``_safe``), h the
-    children's heuristic. Returns (count, missing, sum p r, sum p h, 1 - kept), count -1 where no
-    joint outcome is kept.
-
-    ``outcomes``' enumeration, compiled: depth first over the agents (agent 0's label most
-    significant), a partial joint outcome dropped, with all its continuations, where an agent's
-    label has probability 0 or the product falls below eps. The products run agent by agent from
-    1.0 and the sums left to right from 0.0, the Python enumeration's IEEE operations in its order
-    (numba without fastmath keeps them), so the results are its bit for bit."""
-    n, m = cond.shape[0], cond.shape[3]
-    kept_p = np.empty(m ** n)
-    kept_s = np.empty(m ** n)
-    label = np.empty(n, np.int64)
-    prob = np.empty(n + 1)
-    safety = np.empty(n + 1)
-    prob[0], safety[0], label[0] = 1.0, 1.0, -1
-    count, j = 0, 0
-    while j >= 0:
-        label[j] += 1
-        if label[j] >= m:
-            j -= 1
-            continue
-        c = cond[j, q, g[j], label[j]]
-        p = prob[j] * c
-        if not (c > 0.0 and p >= eps):
-            continue
-        t = safety[j] * safe[j, q, g[j], label[j]]
-        if j == n - 1:
-            kept_p[count], kept_s[count] = p, t
-            count += 1
-        else:
-            prob[j + 1], safety[j + 1] = p, t
-            j += 1
-            label[j] = -1
-    kept = 0.0
-    for i in range(count):
-        kept += kept_p[i]
-    if not kept > 0.0:
-        return -1, 1.0, 0.0, 0.0, 0.0
-    positive, total, weighted, value = 0, 0.0, 0.0, 0.0
-    for i in range(count):
-        p = kept_p[i] / kept
-        if p > 0.0:
-            positive += 1
-            total += p
-            weighted += p * (1.0 - kept_s[i])
-            value += p * h
-    missing = 1.0 - total
-    return positive, (missing if missing > 0.0 else 0.0), weighted, value, 1.0 - kept
-
-
-def warm_leaf_sums(num_agents: int, num_maneuvers: int) -> None:
-    """Load (or compile) :func:`_leaf_sums` for ``num_agents`` agents before anything is timed: numba
-    types a call on its first use, about 0.4 s with its code cached on disk (1-2 s to compile)."""
-    zeros = np.zeros((num_agents, 1, 1, num_maneuvers))
-    _leaf_sums(zeros, zeros, 0, (0,) * num_agents, 1e-4, 0.0)
+def warm_compiled(num_agents: int, num_maneuvers: int) -> None:
+    """Load (or compile) the compiled searches (:mod:`jaxrisk.planner.compiled`) for ``num_agents``
+    agents before anything is timed: numba types each kernel on its first use, about a second with
+    their code cached on disk (several to compile)."""
+    M = int(num_maneuvers)
+    zeros = np.zeros(num_agents * 2 * M)
+    off, hoff = np.array([0], np.int64), np.array([0, 1], np.int64)
+    valid, costs = np.ones(2, bool), np.ones(2)
+    compiled.leaf_sums(zeros, zeros, 0, 1, 1, M, num_agents, 0, (0,) * num_agents, 1e-4, 0.0)
+    compiled.rao_star(zeros, zeros, off, np.zeros(3), hoff, valid, costs, num_agents, 2, M, 1, 1e-4, 0.1, 10, 0.0)
+    compiled.safest(zeros, zeros, off, np.zeros(3), hoff, valid, costs, num_agents, 2, M, 1, 1e-4, 0.0)
 
 
 class _Prepared:
@@ -210,22 +164,35 @@ class _Prepared:
         self.prediction_pruned_mass = np.asarray(r.pruned_mass, np.float64)[rows]
         self.bad_input = np.asarray(r.bad_input, bool)[rows]
         # Per step d, indexed by the ego prefix q of length d+1 (its first full sequence is
-        # q * A^(H-1-d)) and the agent's parent code g at depth d-1: arrays (B, n, A^(d+1), M^d, M).
+        # q * A^(H-1-d)) and the agent's parent code g at depth d-1: arrays (B, n, A^(d+1), M^d, M),
+        # views into one flat row per trial for the compiled searches (``compiled``'s layout).
+        shapes = [(n, A ** (d + 1), M ** d, M) for d in range(H)]
+        self.offsets = np.cumsum([0] + [int(np.prod(shape)) for shape in shapes[:-1]], dtype=np.int64)
+        self.cond_flat = np.empty((count, sum(int(np.prod(shape)) for shape in shapes)))
+        self.safe_flat = np.empty_like(self.cond_flat)
         self.cond, self.safe = [], []
-        for d in range(H):
+        for d, shape in enumerate(shapes):
             prefixes = slice(None, None, A ** (H - 1 - d))
-            shape = (count, n, A ** (d + 1), M ** d, M)
-            w = surv[:, :, prefixes, d, : M ** (d + 1)].reshape(shape)
+            block = slice(self.offsets[d], self.offsets[d] + int(np.prod(shape)))
+            cond = self.cond_flat[:, block].reshape((count,) + shape)
+            safe = self.safe_flat[:, block].reshape((count,) + shape)
+            w = surv[:, :, prefixes, d, : M ** (d + 1)].reshape(cond.shape)
             total = w.sum(axis=-1, keepdims=True)
-            self.cond.append(np.divide(w, total, out=np.zeros_like(w), where=total > 0))
-            self.safe.append(1.0 - step_risk[:, :, prefixes, d, : M ** (d + 1)].reshape(shape))
-        # Heuristic per node depth d and ego prefix e (A^d of them).
+            cond[...] = np.divide(w, total, out=np.zeros_like(w), where=total > 0)
+            safe[...] = 1.0 - step_risk[:, :, prefixes, d, : M ** (d + 1)].reshape(safe.shape)
+            self.cond.append(cond)
+            self.safe.append(safe)
+        # Heuristic per node depth d and ego prefix e (A^d of them), also flat per trial.
         heuristic = []
         for d in range(H + 1):
             at = ego_s0[:, None] if d == 0 else ego_s[:, :: A ** (H - d), d - 1]
             to_go = np.maximum(0.0, self.goal_s - at) / self.v_max
             heuristic.append(self.min_rate * np.maximum((H - d) * self.decision_s, to_go))
         self.heuristic = [h.tolist() for h in heuristic]
+        self.heuristic_flat = np.concatenate(heuristic, axis=1)
+        self.heuristic_offsets = np.cumsum([0] + [A ** d for d in range(H)], dtype=np.int64)
+        self.valid_array = valid
+        self.cost_array = np.asarray(self.costs)
         self.riskless_action = self._riskless_actions(step_risk, valid, heuristic[H])
 
     def _riskless_actions(self, step_risk, valid, leaf_heuristic) -> list[int | None]:
@@ -255,9 +222,38 @@ class _Prepared:
         problem._cond = [c[b] for c in self.cond]
         problem._safe = [s[b] for s in self.safe]
         problem._heuristic = [h[b] for h in self.heuristic]
+        problem._flat = (self.cond_flat[b], self.safe_flat[b], self.offsets, self.heuristic_flat[b],
+                         self.heuristic_offsets, self.valid_array[b], self.cost_array,
+                         self.n, self.A, self.M, self.H, self.epsilon)
         problem.riskless_action = self.riskless_action[b]
         problem._children = {}
         problem._risk = {}
+
+
+class _Policy(Mapping):
+    """The compiled RAO*'s policy, node ``(d, e, g)`` -> action, read from its arrays (nodes (k, 2 + n),
+    actions (k,)) into a dict only when first looked at: the closed loop reads only the root action."""
+
+    def __init__(self, nodes: np.ndarray, actions: np.ndarray):
+        self._arrays, self._dict = (nodes, actions), None
+
+    def _items(self) -> dict:
+        if self._dict is None:
+            nodes, actions = self._arrays
+            self._dict = {(int(row[0]), int(row[1]), tuple(row[2:].tolist())): int(a) for row, a in zip(nodes, actions)}
+        return self._dict
+
+    def __getitem__(self, node):
+        return self._items()[node]
+
+    def __iter__(self):
+        return iter(self._items())
+
+    def __len__(self):
+        return len(self._arrays[1])
+
+    def __repr__(self):
+        return repr(self._items())
 
 
 class VehicleProblem:
@@ -345,18 +341,40 @@ class VehicleProblem:
         enumeration without building the children, their risks summed as ``risk`` would give them
         (1 - the product of the agents' no-near-collision factors) and their common heuristic.
         The ``epsilon`` pruning and ``pruned_mass`` are ``outcomes``'; the float operations are
-        the same, in the same order (compiled: :func:`_leaf_sums`; tests/test_vehicle.py checks the
+        the same, in the same order (compiled: :func:`compiled.leaf_sums`; tests/test_vehicle.py checks the
         searches agree bit for bit)."""
         d, e, g = node
         if d + 1 < self.H:
             return None
         q = e * self.A + action
-        count, missing, weighted, value, unkept = _leaf_sums(self._cond[d], self._safe[d], q, g, self.epsilon,
-                                                             self._heuristic[d + 1][q])
+        cond, safe, off, heur, hoff = self._flat[:5]
+        count, missing, weighted, value, unkept = compiled.leaf_sums(
+            cond, safe, int(off[d]), self.A ** (d + 1), self.M ** d, self.M, self.n, q, g, self.epsilon,
+            heur[hoff[d + 1] + q])
         if count < 0:
             return 0, 1.0, 0.0, 0.0
         self.pruned_mass = max(self.pruned_mass, unkept)
         return count, missing, weighted, value
+
+    def compiled_rao_star(self, risk_bound: float, max_expansions: int) -> SearchResult | None:
+        """The optional ``CCProblem`` fast path of ``rao_star``: the same search compiled
+        (:func:`compiled.rao_star`), its result and ``pruned_mass`` the generic search's bit for bit;
+        None where its node order code would not fit in an int64 (``compiled.order_fits``)."""
+        if not compiled.order_fits(self.n, self.A, self.M, self.H):
+            return None
+        t0 = time.perf_counter()
+        (status, action, value, er, expanded, evaluated, self.pruned_mass, nodes,
+         actions) = compiled.rao_star(*self._flat, float(risk_bound), int(max_expansions), self.pruned_mass)
+        if status != compiled.SOLVED:
+            return failed_result(compiled.STATUS[status], expanded, evaluated, t0)
+        return SearchResult(True, None if action < 0 else int(action), _Policy(nodes, actions), value, er, expanded,
+                            evaluated, time.perf_counter() - t0, "solved")
+
+    def compiled_safest(self) -> tuple[int | None, float, float]:
+        """The optional ``CCProblem`` fast path of ``safest_action``, compiled
+        (:func:`compiled.safest`): its result and ``pruned_mass`` the generic walk's bit for bit."""
+        action, er, cost, self.pruned_mass = compiled.safest(*self._flat, self.pruned_mass)
+        return (None if action < 0 else int(action)), er, cost
 
     def cost(self, node, action):
         return self.costs[action]
