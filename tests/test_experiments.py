@@ -172,7 +172,7 @@ def test_table_pieces_and_search_workers_change_no_number(left_turn_cfg, lt_mode
 
     keys = trial_keys(7, 0, 5)
     spec = PlannerSpec("ours", 0.01)
-    pooled = ClosedLoop(left_turn_cfg, lt_model, spec).run(keys)  # one piece of 5 (padded to 8), 2 workers
+    pooled = ClosedLoop(left_turn_cfg, lt_model, spec, search_workers=2).run(keys)  # one piece of 5 (padded to 8)
     monkeypatch.setattr(loop_module, "TABLE_PIECE", 2)  # pieces of 2, 2, 1, searched in this process
     local = ClosedLoop(left_turn_cfg, lt_model, spec, search_workers=0).run(keys)
     for field in ("action", "exec_risk", "nodes_expanded", "pruned_mass", "positions", "outcome"):

@@ -1,11 +1,11 @@
 """The online planning loop (paper Alg. 2), batched across trials in lock-step.
 
 At each control period, for all B trials at once: one jitted call filters and predicts every
-agent from its observation window, jitted calls roll out the ego's action sequences and
-build the risk tables of the live trials (in pieces, ``TABLE_PIECE``), the host-side planner
-(RAO* or the exact solver) runs once per live trial in worker processes as soon as its piece
-is built, and one jitted call steps the world. Finished trials (goal, near collision, time
-limit) are frozen by the world and cost neither risk-table nor planner time.
+agent from its observation window, jitted calls roll out the ego's action sequences and build the
+risk tables of the live trials (in pieces, ``TABLE_PIECE``), the host-side planner (RAO* or the
+exact solver) runs once per live trial as soon as its piece is built (in this process, or in
+worker processes: ``SEARCH_WORKERS``), and one jitted call steps the world. Finished trials (goal,
+near collision, time limit) are frozen by the world and cost neither risk-table nor planner time.
 
 Planners: :mod:`jaxrisk.experiments.planners` (the Table 1 rows and plug-ins).
 
@@ -43,13 +43,17 @@ from .sharding import trial_mesh, trial_parallel
 OUTCOMES = ("success", "near_collision", "timeout")
 
 TABLE_PIECE = 32
-"""Live trials per risk-table call. XLA runs each call on one core and the search is host-side
-Python, so the work of a step is spread over the cores: worker threads build the tables of later
-pieces while worker processes search the pieces already built. A piece is padded to a power of two, so a sweep compiles at most
-log2(TABLE_PIECE) + 1 table shapes. The numbers do not depend on the split (tested)."""
+"""Live trials per risk-table call. XLA runs each call on one core, so the work of a step is spread
+over the cores: worker threads build the tables of later pieces while the pieces already built are
+searched. A piece is padded to a power of two, so a sweep compiles at most log2(TABLE_PIECE) + 1
+table shapes. The numbers do not depend on the split (tested)."""
 TABLE_WORKERS = 2
-SEARCH_WORKERS = 2
-"""Processes that run the host-side search (``planner.workers``; 0: in the calling process)."""
+SEARCH_WORKERS = 0
+"""Processes that run the host-side search (``planner.workers``; 0: in the calling process). Since
+the vehicle problem's RAO* is compiled (``planner.compiled``) the loop's own process is faster: 250
+lane-change trials of ``conservative`` took 27.3 and 23.6 s against 38.4 and 30.5 s with 2
+processes, 500 of ``ours`` 21.2 and 23.3 s against 22.1, 23.1 and 22.6 s (README, Experiments). A
+pure-Python search (the exact solver of ``ours_exact``) may still gain from 2."""
 
 
 def _run_now(fn, *args) -> Future:

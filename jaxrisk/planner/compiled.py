@@ -19,11 +19,16 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+_jit = numba.njit(cache=True, error_model="numpy")
+"""Compiled once and cached on disk (next to this file). Every division here is by a number the
+code has checked to be positive, so numpy's error model (no zero-division checks) changes no
+result and spares their branches (about a fifth of the compilation)."""
+
 SOLVED, INFEASIBLE, BUDGET_EXHAUSTED = 0, 1, 2
 STATUS = ("solved", "infeasible", "budget_exhausted")
 
 
-@numba.njit(cache=True)
+@_jit
 def scratch(n, m):
     """The buffers of one enumeration (``_enumerate``): the kept outcomes' probability products,
     no-near-collision products and labels (m^n of each), and the walk's label, product and safety
@@ -33,7 +38,7 @@ def scratch(n, m):
             np.empty(n + 1), np.empty(n + 1))
 
 
-@numba.njit(cache=True)
+@_jit
 def _enumerate(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, buffers):
     """The joint outcomes of (node, action) that survive the epsilon pruning, in ``outcomes``'
     order: depth first over the agents (agent 0's label most significant), a partial joint outcome
@@ -67,7 +72,7 @@ def _enumerate(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, buffers
     return count
 
 
-@numba.njit(cache=True)
+@_jit
 def _leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h, buffers):
     count = _enumerate(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, buffers)
     kept_p, kept_s = buffers[0], buffers[1]
@@ -88,7 +93,7 @@ def _leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h, buff
     return positive, (missing if missing > 0.0 else 0.0), weighted, value, 1.0 - kept
 
 
-@numba.njit(cache=True)
+@_jit
 def leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h):
     """``VehicleProblem.terminal_outcome_sums`` of the node with label codes ``g`` (n ints) after ego
     prefix ``q`` at depth H - 1 (the step's block of the flat arrays starts at ``base``), h the
@@ -104,20 +109,33 @@ def order_fits(n: int, num_actions: int, num_maneuvers: int, horizon: int) -> bo
     return (num_actions * num_maneuvers ** n + 1) ** max(horizon - 1, 0) < 2 ** 62
 
 
-@numba.njit(cache=True, inline="always")
+@_jit
 def _combine(r, missing, weighted):
     x = r + (1.0 - r) * (missing + weighted)
     return x if x < 1.0 else 1.0
 
 
-@numba.njit(cache=True)
+@_jit
 def _grow(a, size):
-    out = np.empty((size,) + a.shape[1:], a.dtype)
-    out[: len(a)] = a
+    """``a`` (1-D) copied into a larger array (loops, not slices: a slice assignment costs numba
+    about a second of compilation)."""
+    out = np.empty(size, a.dtype)
+    for i in range(len(a)):
+        out[i] = a[i]
     return out
 
 
-@numba.njit(cache=True, inline="always")
+@_jit
+def _grow_rows(a, size):
+    """``a`` (2-D) copied into one with more rows."""
+    out = np.empty((size, a.shape[1]), a.dtype)
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[i, j] = a[i, j]
+    return out
+
+
+@_jit
 def _heap_less(hr, ho, hc, a, b):
     if hr[a] != hr[b]:
         return hr[a] < hr[b]
@@ -126,7 +144,7 @@ def _heap_less(hr, ho, hc, a, b):
     return hc[a] < hc[b]
 
 
-@numba.njit(cache=True, inline="always")
+@_jit
 def _heap_swap(hr, ho, hc, hn, a, b):
     hr[a], hr[b] = hr[b], hr[a]
     ho[a], ho[b] = ho[b], ho[a]
@@ -134,7 +152,7 @@ def _heap_swap(hr, ho, hc, hn, a, b):
     hn[a], hn[b] = hn[b], hn[a]
 
 
-@numba.njit(cache=True)
+@_jit
 def rao_star(cond, safe, off, heur, hoff, root_valid, costs, n, A, M, H, eps, delta, max_expansions, pruned):
     """RAO* (``rao_star._RaoStar``) on the vehicle problem's flat arrays.
 
@@ -313,7 +331,7 @@ def rao_star(cond, safe, off, heur, hoff, root_valid, costs, n, A, M, H, eps, de
                     kept += kept_p[i]
                 if count + got > cap:
                     cap = 2 * (count + got)
-                    nd, ne, ng, npar = _grow(nd, cap), _grow(ne, cap), _grow(ng, cap), _grow(npar, cap)
+                    nd, ne, ng, npar = _grow(nd, cap), _grow(ne, cap), _grow_rows(ng, cap), _grow(npar, cap)
                     nprob, nreach, norder = _grow(nprob, cap), _grow(nreach, cap), _grow(norder, cap)
                     nrisk, nvalue, ner = _grow(nrisk, cap), _grow(nvalue, cap), _grow(ner, cap)
                     nterm, nexp, ndead = _grow(nterm, cap), _grow(nexp, cap), _grow(ndead, cap)
@@ -433,7 +451,9 @@ def rao_star(cond, safe, off, heur, hoff, root_valid, costs, n, A, M, H, eps, de
             ed = nbest[x]
             if ed < 0:
                 continue
-            pol_nodes[k, 0], pol_nodes[k, 1], pol_nodes[k, 2:] = nd[x], ne[x], ng[x]
+            pol_nodes[k, 0], pol_nodes[k, 1] = nd[x], ne[x]
+            for j in range(n):
+                pol_nodes[k, 2 + j] = ng[x, j]
             pol_actions[k] = eaction[ed]
             k += 1
             for c in range(echild0[ed] + enchild[ed] - 1, echild0[ed] - 1, -1):
@@ -443,7 +463,7 @@ def rao_star(cond, safe, off, heur, hoff, root_valid, costs, n, A, M, H, eps, de
             pol_nodes[:k], pol_actions[:k])
 
 
-@numba.njit(cache=True)
+@_jit
 def safest(cond, safe, off, heur, hoff, root_valid, costs, n, A, M, H, eps, pruned):
     """``problem.safest_action`` on the vehicle problem's flat arrays: (action (-1: none), execution
     risk, expected cost, pruned mass (the running maximum, from ``pruned``)).
