@@ -9,7 +9,7 @@ depend only on its key ``fold_in(PRNGKey(seed), i)`` and on the chunk it runs in
 which process or worker runs that chunk, so both backends give the same per-trial outcomes.
 
 - ``LocalBackend``: the chunks one after the other in this process (the closed loop spreads a
-  step over the cores itself: table threads and search worker processes).
+  step over the cores itself: table threads, and search worker processes if asked for).
 - ``RayBackend``: a pool of actors, each holding the config and model and compiling the
   kernels once (per chunk shape), then running chunk after chunk; the driver hands the next
   chunk to whichever actor is idle. An actor that dies mid-chunk costs only that chunk: it is
