@@ -26,7 +26,7 @@ from jaxrisk.experiments.figures import plot_profile
 from jaxrisk.experiments.profile import (at_horizon, fit_intent_model, planning_case, profile_cell, profile_config,
                                         representative_states)
 from jaxrisk.experiments.planners import SearchJob, solve_piece
-from jaxrisk.planner.problem import evaluate_policy, safest_action
+from jaxrisk.planner.problem import evaluate_policy, safest_action, sum_left
 from jaxrisk.planner.rao_star import rao_star
 from jaxrisk.planner.registry import solve
 from jaxrisk.planner.vehicle import (PlanningTables, VehicleProblem, make_planning_tables, solve_gc_paused,
@@ -349,9 +349,9 @@ def summed_outcomes(problem, node, action):
     """``terminal_outcome_sums`` through the generic methods: ``outcomes``' probabilities and
     children, each child's ``risk`` and ``heuristic``, summed left to right from 0.0."""
     kids = [(p, child) for p, child in problem.outcomes(node, action) if p > 0.0]
-    total = sum(p for p, _ in kids)
-    return (len(kids), max(0.0, 1.0 - total), sum(p * problem.risk(c) for p, c in kids),
-            sum(p * problem.heuristic(c) for p, c in kids))
+    total = sum_left(p for p, _ in kids)
+    return (len(kids), max(0.0, 1.0 - total), sum_left(p * problem.risk(c) for p, c in kids),
+            sum_left(p * problem.heuristic(c) for p, c in kids))
 
 
 @settings(max_examples=30, deadline=None)

@@ -1,12 +1,12 @@
 """The vehicle problem's searches compiled (numba): RAO* and the safest policy over flat arrays.
 
-``VehicleProblem`` hands these kernels its per-step arrays flattened (``VehicleArrays``); each
-kernel does what the generic Python code does on the same problem (``rao_star._RaoStar``,
-``problem.safest_action`` through ``VehicleProblem.outcomes`` and ``terminal_outcome_sums``), the
-same IEEE operations in the same order (numba without fastmath keeps them), so its results are the
-generic search's bit for bit: tests/test_vehicle.py checks every field. The Python sums they
-repeat run left to right from 0 (``sum()`` up to Python 3.11; 3.12 made ``sum()`` of floats
-compensated, and the generic search would then differ from these in the last bit).
+``VehicleProblem`` hands these kernels its per-step arrays flattened per trial (its ``_flat``:
+cond, safe, off, heur, hoff, root_valid, costs, n, A, M, H, eps); each kernel does what the generic
+Python code does on the same problem (``rao_star._RaoStar``, ``problem.safest_action`` through
+``VehicleProblem.outcomes`` and ``terminal_outcome_sums``), the same IEEE operations in the same
+order (numba without fastmath keeps them; the Python sums run left to right from 0,
+``problem.sum_left``), so its results are the generic search's bit for bit: tests/test_vehicle.py
+checks every field.
 
 Layout. Agent j's survival-conditioned child probability of label k in step d, after ego prefix q
 (length d+1) and parent label code g, is ``cond[off[d] + ((j * A^(d+1) + q) * M^d + g) * M + k]``;

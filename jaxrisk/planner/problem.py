@@ -198,10 +198,20 @@ def checked_outcomes(
         if p > 0.0:
             probs.append(p)
             children.append(child)
-    total = sum(probs)
+    total = sum_left(probs)
     if total > 1.0 + PROB_SUM_TOL:
         raise ValueError(f"outcome probabilities of ({node!r}, {action!r}) sum to {total!r} > 1")
     return probs, children, max(0.0, 1.0 - total)
+
+
+def sum_left(values) -> float:
+    """The float sum of ``values`` left to right from 0.0. ``sum()`` did the same up to Python 3.11
+    (3.12 made it compensated): the solvers use this one so that every version gives the compiled
+    searches' (``planner.compiled``) numbers bit for bit."""
+    total = 0.0
+    for v in values:
+        total += v
+    return total
 
 
 def combine_risk(r: float, missing: float, weighted_child_risk: float) -> float:

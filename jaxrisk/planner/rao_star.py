@@ -21,6 +21,7 @@ from .problem import (
     failed_result,
     node_heuristic,
     node_risk,
+    sum_left,
 )
 
 
@@ -152,7 +153,7 @@ class _RaoStar:
                 bounds.append(-math.inf)
                 continue
             available = (bound - parent_risk) / (1.0 - parent_risk)
-            siblings = edge.missing + sum(p * c.er for p, c in zip(edge.probs, edge.children) if c is not child)
+            siblings = edge.missing + sum_left(p * c.er for p, c in zip(edge.probs, edge.children) if c is not child)
             bounds.append(min(1.0, (available - siblings) / child.prob))
         return path, bounds
 
@@ -189,7 +190,7 @@ class _RaoStar:
                         self._new_node(key, edge, p, node.reach * p, node.order + ((index, slot),))
                         for slot, (p, key) in enumerate(zip(probs, keys))
                     ]
-                    weighted = sum(p * c.er for p, c in zip(probs, edge.children))
+                    weighted = sum_left(p * c.er for p, c in zip(probs, edge.children))
             # Admissible er(b, a) already over the bound: RAO* discards the action for good.
             if combine_risk(node.risk, missing, weighted) <= bound:
                 node.edges.append(edge)

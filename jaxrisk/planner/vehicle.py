@@ -44,7 +44,7 @@ from flax import struct
 from ..risk.tables import RiskTable, ellipse_to_disk, risk_tables_batched
 from ..world.scenario import Scenario, WorldState
 from . import compiled
-from .problem import SearchResult, failed_result
+from .problem import SearchResult, failed_result, sum_left
 from .registry import solve
 
 
@@ -325,7 +325,7 @@ class VehicleProblem:
             kids = self._agent_children(d, q, j, g[j])
             partial = [(p * c, s * t, codes + (code,)) for p, s, codes in partial
                        for code, c, t in kids if p * c >= eps]
-        kept = sum(p for p, _, _ in partial)
+        kept = sum_left(p for p, _, _ in partial)
         if kept <= 0.0:
             return []
         self.pruned_mass = max(self.pruned_mass, 1.0 - kept)
