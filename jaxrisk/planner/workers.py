@@ -1,6 +1,7 @@
-"""Host-side search in worker processes.
+"""Host-side search in worker processes (``ClosedLoop(search_workers=N)``; the closed loop's default
+is its own process, since the vehicle problem's RAO* is compiled, ``planner.compiled``).
 
-The search is pure Python, so threads would serialise on the interpreter lock; these are
+A pure-Python search (the exact solver) would serialise on the interpreter lock in threads; these are
 separate interpreters (``python -m jaxrisk.planner.workers``) that read pickled calls
 ``(function, args)`` on stdin and answer ``(ok, result or traceback)`` on stdout, one call
 at a time. They are plain subprocesses rather than a ``multiprocessing`` pool so that the
