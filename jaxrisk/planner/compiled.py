@@ -73,14 +73,25 @@ def _enumerate(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, buffers
 
 
 @_jit
-def _leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h, buffers):
+def _kept_outcomes(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, buffers, pruned):
+    """``_enumerate``, then the kept mass (summed left to right) and the running pruned mass as
+    ``VehicleProblem.outcomes`` updates it (only where something is kept): (count, kept, pruned)."""
     count = _enumerate(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, buffers)
-    kept_p, kept_s = buffers[0], buffers[1]
+    kept_p = buffers[0]
     kept = 0.0
     for i in range(count):
         kept += kept_p[i]
+    if kept > 0.0 and 1.0 - kept > pruned:
+        pruned = 1.0 - kept
+    return count, kept, pruned
+
+
+@_jit
+def _leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h, buffers, pruned):
+    count, kept, pruned = _kept_outcomes(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, buffers, pruned)
     if not kept > 0.0:
-        return -1, 1.0, 0.0, 0.0, 0.0
+        return 0, 1.0, 0.0, 0.0, pruned
+    kept_p, kept_s = buffers[0], buffers[1]
     positive, total, weighted, value = 0, 0.0, 0.0, 0.0
     for i in range(count):
         p = kept_p[i] / kept
@@ -90,18 +101,18 @@ def _leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h, buff
             weighted += p * (1.0 - kept_s[i])
             value += p * h
     missing = 1.0 - total
-    return positive, (missing if missing > 0.0 else 0.0), weighted, value, 1.0 - kept
+    return positive, (missing if missing > 0.0 else 0.0), weighted, value, pruned
 
 
 @_jit
-def leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h):
+def leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h, pruned):
     """``VehicleProblem.terminal_outcome_sums`` of the node with label codes ``g`` (n ints) after ego
     prefix ``q`` at depth H - 1 (the step's block of the flat arrays starts at ``base``), h the
-    children's heuristic. Returns (count, missing, sum p r, sum p h, 1 - kept), count -1 where no
-    joint outcome is kept: ``outcomes``' enumeration and renormalisation, ``checked_outcomes``'
-    dropping of zero probabilities, and the children's risks 1 - prod safe summed as ``risk`` would
-    give them."""
-    return _leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h, scratch(n, m))
+    children's heuristic. Returns (count, missing, sum p r, sum p h, pruned mass (the running
+    maximum, from ``pruned``)), (0, 1, 0, 0, pruned) where no joint outcome is kept: ``outcomes``'
+    enumeration and renormalisation, ``checked_outcomes``' dropping of zero probabilities, and the
+    children's risks 1 - prod safe summed as ``risk`` would give them."""
+    return _leaf_sums(cond, safe, base, n_prefixes, n_parents, m, n, q, g, eps, h, scratch(n, m), pruned)
 
 
 def order_fits(n: int, num_actions: int, num_maneuvers: int, horizon: int) -> bool:
@@ -316,19 +327,14 @@ def rao_star(cond, safe, off, heur, hoff, root_valid, costs, n, A, M, H, eps, de
             ed = ecount
             epar[ed], eindex[ed], eaction[ed], ecost[ed] = node, index, action, costs[action]
             if d + 1 >= H:
-                got, missing, weighted, value, unkept = _leaf_sums(
-                    cond, safe, off[d], n_prefixes, n_parents, M, n, q, ng[node], eps, heur[hoff[d + 1] + q], buffers)
-                if got < 0:
-                    got, missing, weighted, value = 0, 1.0, 0.0, 0.0
-                elif unkept > pruned:
-                    pruned = unkept
+                got, missing, weighted, value, pruned = _leaf_sums(
+                    cond, safe, off[d], n_prefixes, n_parents, M, n, q, ng[node], eps, heur[hoff[d + 1] + q], buffers,
+                    pruned)
                 evaluations += got
                 eleaf[ed], elw[ed], elv[ed], echild0[ed], enchild[ed] = True, weighted, value, count, 0
             else:
-                got = _enumerate(cond, safe, off[d], n_prefixes, n_parents, M, n, q, ng[node], eps, buffers)
-                kept = 0.0
-                for i in range(got):
-                    kept += kept_p[i]
+                got, kept, pruned = _kept_outcomes(cond, safe, off[d], n_prefixes, n_parents, M, n, q, ng[node], eps,
+                                                   buffers, pruned)
                 if count + got > cap:
                     cap = 2 * (count + got)
                     nd, ne, ng, npar = _grow(nd, cap), _grow(ne, cap), _grow_rows(ng, cap), _grow(npar, cap)
@@ -338,8 +344,6 @@ def rao_star(cond, safe, off, heur, hoff, root_valid, costs, n, A, M, H, eps, de
                     nedge0, nedges, nbest = _grow(nedge0, cap), _grow(nedges, cap), _grow(nbest, cap)
                 first, total, weighted = count, 0.0, 0.0
                 if kept > 0.0:
-                    if 1.0 - kept > pruned:
-                        pruned = 1.0 - kept
                     h = heur[hoff[d + 1] + q]
                     slot = 0
                     for i in range(got):
@@ -545,23 +549,15 @@ def safest(cond, safe, off, heur, hoff, root_valid, costs, n, A, M, H, eps, prun
             fw[k] = fv[k] = fvc[k] = ftot[k] = 0.0
             fi[k] = 0
             if d + 1 >= H:
-                got, missing, weighted, value, unkept = _leaf_sums(
-                    cond, safe, off[d], A ** (d + 1), M ** d, M, n, q, fg[k], eps, heur[hoff[d + 1] + q], buffers)
-                if got < 0:
-                    missing, weighted, value = 1.0, 0.0, 0.0
-                elif unkept > pruned:
-                    pruned = unkept
+                _, missing, weighted, value, pruned = _leaf_sums(
+                    cond, safe, off[d], A ** (d + 1), M ** d, M, n, q, fg[k], eps, heur[hoff[d + 1] + q], buffers,
+                    pruned)
                 fw[k], fv[k], fvc[k] = weighted, value, value
                 fgot[k], fmiss[k] = -1, missing
             else:
-                got = _enumerate(cond, safe, off[d], A ** (d + 1), M ** d, M, n, q, fg[k], eps,
-                                 (fp[k], fs[k], flab[k], buffers[3], buffers[4], buffers[5]))
-                kept = 0.0
-                for i in range(got):
-                    kept += fp[k, i]
+                got, kept, pruned = _kept_outcomes(cond, safe, off[d], A ** (d + 1), M ** d, M, n, q, fg[k], eps,
+                                                   (fp[k], fs[k], flab[k], buffers[3], buffers[4], buffers[5]), pruned)
                 if kept > 0.0:
-                    if 1.0 - kept > pruned:
-                        pruned = 1.0 - kept
                     fgot[k], fkept[k] = got, kept
                 else:
                     fgot[k], fkept[k] = 0, 1.0

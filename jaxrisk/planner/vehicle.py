@@ -116,7 +116,7 @@ def warm_compiled(num_agents: int, num_maneuvers: int) -> None:
     zeros = np.zeros(num_agents * 2 * M)
     off, hoff = np.array([0], np.int64), np.array([0, 1], np.int64)
     valid, costs = np.ones(2, bool), np.ones(2)
-    compiled.leaf_sums(zeros, zeros, 0, 1, 1, M, num_agents, 0, (0,) * num_agents, 1e-4, 0.0)
+    compiled.leaf_sums(zeros, zeros, 0, 1, 1, M, num_agents, 0, (0,) * num_agents, 1e-4, 0.0, 0.0)
     compiled.rao_star(zeros, zeros, off, np.zeros(3), hoff, valid, costs, num_agents, 2, M, 1, 1e-4, 0.1, 10, 0.0)
     compiled.safest(zeros, zeros, off, np.zeros(3), hoff, valid, costs, num_agents, 2, M, 1, 1e-4, 0.0)
 
@@ -193,6 +193,7 @@ class _Prepared:
         self.heuristic_offsets = np.cumsum([0] + [A ** d for d in range(H)], dtype=np.int64)
         self.valid_array = valid
         self.cost_array = np.asarray(self.costs)
+        self.order_fits = compiled.order_fits(n, A, M, H)
         self.riskless_action = self._riskless_actions(step_risk, valid, heuristic[H])
 
     def _riskless_actions(self, step_risk, valid, leaf_heuristic) -> list[int | None]:
@@ -225,6 +226,7 @@ class _Prepared:
         problem._flat = (self.cond_flat[b], self.safe_flat[b], self.offsets, self.heuristic_flat[b],
                          self.heuristic_offsets, self.valid_array[b], self.cost_array,
                          self.n, self.A, self.M, self.H, self.epsilon)
+        problem._order_fits = self.order_fits
         problem.riskless_action = self.riskless_action[b]
         problem._children = {}
         problem._risk = {}
@@ -348,19 +350,16 @@ class VehicleProblem:
             return None
         q = e * self.A + action
         cond, safe, off, heur, hoff = self._flat[:5]
-        count, missing, weighted, value, unkept = compiled.leaf_sums(
+        count, missing, weighted, value, self.pruned_mass = compiled.leaf_sums(
             cond, safe, int(off[d]), self.A ** (d + 1), self.M ** d, self.M, self.n, q, g, self.epsilon,
-            heur[hoff[d + 1] + q])
-        if count < 0:
-            return 0, 1.0, 0.0, 0.0
-        self.pruned_mass = max(self.pruned_mass, unkept)
+            heur[hoff[d + 1] + q], self.pruned_mass)
         return count, missing, weighted, value
 
     def compiled_rao_star(self, risk_bound: float, max_expansions: int) -> SearchResult | None:
         """The optional ``CCProblem`` fast path of ``rao_star``: the same search compiled
         (:func:`compiled.rao_star`), its result and ``pruned_mass`` the generic search's bit for bit;
         None where its node order code would not fit in an int64 (``compiled.order_fits``)."""
-        if not compiled.order_fits(self.n, self.A, self.M, self.H):
+        if not self._order_fits:
             return None
         t0 = time.perf_counter()
         (status, action, value, er, expanded, evaluated, self.pruned_mass, nodes,
