@@ -28,6 +28,7 @@ from jaxrisk.risk.montecarlo import (
     mixture_se,
     standard_normal_draws,
 )
+from jaxrisk.risk import tables as risk_tables_module
 from jaxrisk.risk.tables import RiskTable, ellipse_to_disk, encode_prefix, risk_tables, risk_tables_batched
 
 from .conftest import chained_execution_risk
@@ -664,3 +665,24 @@ def test_skipping_far_branches_changes_no_number(branches):
     draws = agent_branch_draws(jax.random.key(11), N_AGENTS, branches, K_TABLE)
     _, risk = tables_match_reference(ego, pred, mask, draws)
     assert np.max(risk[0]) > 0.05  # the near branches still carry risk
+
+
+def test_unless_traces_its_work_once_and_skips_it_when_far():
+    """``risk_tables_module._unless``: compute's value unless every entry of far is True, then zeros of its
+    shapes and dtypes; compute is traced once however deep the nesting (each level of tracing it
+    twice multiplied the table programs' tracing time)."""
+    traced = []
+
+    def compute():
+        traced.append(1)
+        return jnp.arange(3.0) + 1.0, jnp.ones((2,), bool)
+
+    nested = jax.jit(lambda far: risk_tables_module._unless(far[0], lambda: risk_tables_module._unless(far[1], compute)))
+    for far, expect in [((False, False), (np.arange(3.0) + 1, np.ones(2, bool))),
+                        ((True, False), (np.zeros(3), np.zeros(2, bool))),
+                        ((False, True), (np.zeros(3), np.zeros(2, bool)))]:
+        value, flag = nested(jnp.asarray(far))
+        np.testing.assert_array_equal(np.asarray(value), expect[0])
+        np.testing.assert_array_equal(np.asarray(flag), expect[1])
+        assert value.dtype == jnp.float32 and flag.dtype == jnp.bool_
+    assert len(traced) == 1

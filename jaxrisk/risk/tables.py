@@ -66,6 +66,7 @@ import functools
 import math
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -195,9 +196,15 @@ def blocks_far(ego_paths, mean, chol, valid, safety_sq, z_max):
 
 def _unless(far, compute):
     """``compute()``, or zeros of its shapes where every entry of ``far`` is True (a cond: the
-    work is really skipped)."""
-    none = lambda: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(compute))
-    return jax.lax.cond(jnp.all(far), none, compute)
+    work is really skipped).
+
+    ``compute`` is traced once, into a jaxpr that the cond's branch replays: tracing it for its
+    shapes and again as the branch doubled the Python tracing per level of nesting, four times
+    over for the groups inside a block, seconds per table program at H = 4."""
+    traced, shapes = jax.make_jaxpr(compute, return_shape=True)()
+    replay = jax.extend.core.jaxpr_as_fun(traced)
+    none = lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    return jax.lax.cond(jnp.all(far), none, lambda: jax.tree.unflatten(jax.tree.structure(shapes), replay()))
 
 
 def _prefix_groups(ego_paths, num_actions, horizon, decision_clocks):
