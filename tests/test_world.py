@@ -139,6 +139,20 @@ def test_vmapped_and_unbatched_steps_agree(request, name):
         np.testing.assert_allclose(batch.kin.d[i], s.kin.d, rtol=1e-6, atol=1e-5)
 
 
+@pytest.mark.parametrize("name", ["left_turn_cfg", "lane_change_cfg"])
+def test_reset_and_step_give_states_of_one_type(request, name):
+    """Every field of a reset state has the dtype, weak type and shape of a stepped one: a jitted
+    kernel that takes the state (perception, tables, step) then compiles one program for both,
+    not a second for the first control period."""
+    sc = Scenario(request.getfixturevalue(name))
+    state = sc.reset(jax.random.PRNGKey(0))
+    stepped = jax.jit(sc.step)(state, 0)
+    paths = jax.tree_util.tree_flatten_with_path(state)[0]
+    assert jax.tree.structure(state) == jax.tree.structure(stepped)
+    for (path, a), b in zip(paths, jax.tree.leaves(stepped)):
+        assert jax.typeof(a) == jax.typeof(b), jax.tree_util.keystr(path)
+
+
 def test_near_collision_detection(left_turn_cfg):
     sc = Scenario(left_turn_cfg)
     state = sc.reset(jax.random.PRNGKey(0))

@@ -208,7 +208,7 @@ class Scenario:
             t=jnp.float32(0.0), step=jnp.int32(0), kin=kin,
             route=jnp.concatenate([self.ego_route[None], routes]),
             lane_start=kin.d, lane_target=pad1(target, ego_d), maneuver=pad1(man, -1), style=style,
-            noise_phase=phase, stopped_s=jnp.zeros((1 + n,)), lc_start_s=jnp.full((1 + n,), NOT_STARTED),
+            noise_phase=phase, stopped_s=jnp.zeros((1 + n,)), lc_start_s=jnp.full((1 + n,), NOT_STARTED, jnp.float32),
             mask=pad1(mask_agents, True), history=jnp.zeros((1 + n, self.window, 2)),
             collided=jnp.bool_(False), reached_goal=jnp.bool_(False), timed_out=jnp.bool_(False),
             done=jnp.bool_(False), completion_time=jnp.float32(-1.0), min_distance=jnp.float32(FAR))
