@@ -65,6 +65,14 @@ def test_resume_gives_the_same_numbers(tmp_path, sweep_dir, left_turn_cfg, lt_mo
         run_sweep(left_turn_cfg, lt_model, specs, trials=TRIALS, seed=3, out_dir=part, chunk=3)
 
 
+def test_every_planner_row_feeds_the_shared_perception_kernel_one_type(left_turn_cfg, lt_model):
+    """The perception kernel is shared by a scenario's rows; its belief arguments have one type
+    whichever planner runs (a weak-typed uniform target compiled a second program for ``ours``)."""
+    loops = [ClosedLoop(left_turn_cfg, lt_model, PlannerSpec(name, 0.001)) for name in ("ours", "risky", "oracle")]
+    types = [tuple(jax.typeof(x) for x in (loop.fixed, loop.target, loop.oracle)) for loop in loops]
+    assert types[0] == types[1] == types[2]
+
+
 def test_risky_turns_at_the_first_step(left_turn_cfg, lt_model):
     loop = ClosedLoop(left_turn_cfg, lt_model, PlannerSpec("risky", 0.001))
     log = loop.run(trial_keys(0, 0, 4))

@@ -209,7 +209,7 @@ class ClosedLoop:
             raise ValueError(f"planner {spec.name!r}: belief {list(belief)} is not a distribution over "
                              f"{self.M} maneuvers")
         self.fixed = jnp.bool_(belief is not None)
-        self.target = jnp.full((self.M,), 1.0 / self.M) if belief is None else jnp.asarray(belief, jnp.float32)
+        self.target = jnp.full((self.M,), 1.0 / self.M, jnp.float32) if belief is None else jnp.asarray(belief, jnp.float32)
         self.kernels = _compiled(cfg, trial_mesh(devices))
         self.draws = estimator_nodes(cfg.risk.estimator, jax.random.PRNGKey(cfg.risk.seed), self.n,
                                      cfg.intent.max_branches, cfg.risk.resolution)
