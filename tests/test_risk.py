@@ -668,9 +668,9 @@ def test_skipping_far_branches_changes_no_number(branches):
 
 
 def test_unless_traces_its_work_once_and_skips_it_when_far():
-    """``risk_tables_module._unless``: compute's value unless every entry of far is True, then zeros of its
-    shapes and dtypes; compute is traced once however deep the nesting (each level of tracing it
-    twice multiplied the table programs' tracing time)."""
+    """``jaxrisk.risk.tables._unless``: compute's value unless every entry of far is True, then
+    zeros of its shapes and dtypes; compute is traced once however deep the nesting (tracing it
+    twice per level multiplied the table programs' tracing time)."""
     traced = []
 
     def compute():
