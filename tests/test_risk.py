@@ -28,7 +28,6 @@ from jaxrisk.risk.montecarlo import (
     mixture_se,
     standard_normal_draws,
 )
-from jaxrisk.risk import tables as risk_tables_module
 from jaxrisk.risk.tables import RiskTable, ellipse_to_disk, encode_prefix, risk_tables, risk_tables_batched
 
 from .conftest import chained_execution_risk
@@ -671,13 +670,15 @@ def test_unless_traces_its_work_once_and_skips_it_when_far():
     """``jaxrisk.risk.tables._unless``: compute's value unless every entry of far is True, then
     zeros of its shapes and dtypes; compute is traced once however deep the nesting (tracing it
     twice per level multiplied the table programs' tracing time)."""
+    from jaxrisk.risk.tables import _unless
+
     traced = []
 
     def compute():
         traced.append(1)
         return jnp.arange(3.0) + 1.0, jnp.ones((2,), bool)
 
-    nested = jax.jit(lambda far: risk_tables_module._unless(far[0], lambda: risk_tables_module._unless(far[1], compute)))
+    nested = jax.jit(lambda far: _unless(far[0], lambda: _unless(far[1], compute)))
     for far, expect in [((False, False), (np.arange(3.0) + 1, np.ones(2, bool))),
                         ((True, False), (np.zeros(3), np.zeros(2, bool))),
                         ((False, True), (np.zeros(3), np.zeros(2, bool)))]:
